@@ -1,0 +1,35 @@
+"""The ``lftgym`` console command: one entry point for the project's commands.
+
+Each subcommand forwards its remaining arguments to the module that implements it, so
+``lftgym cfnn --quick`` is the same as ``python -m pipeline.cfnn --quick``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS = {
+    "trim": ("lftgym.systems.uas.trim", "print the trim of the UAS at an airspeed and flight-path angle"),
+    "flight": ("lftgym.systems.uas.flight", "fly the 60 s case-study flight and save its plot"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``lftgym <command> [arguments]``."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = argparse.ArgumentParser(prog="lftgym", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="command")
+    for name, (_, help_text) in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    args, rest = parser.parse_known_args(argv[:1])
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(COMMANDS[args.command][0])
+    return int(module.main(argv[1:]) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
