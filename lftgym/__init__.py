@@ -19,3 +19,4 @@ __all__ = [
 ]
 
 __version__ = "0.1.0"
+from lftgym import envs as envs  # registers the environments

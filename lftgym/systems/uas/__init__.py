@@ -19,3 +19,14 @@ __all__ = [
     "air_data", "dryden_filter", "dryden_params", "eom", "eom_derivative", "forces_moments",
     "format_trim", "lift_drag_coefficients", "propeller", "trim", "wind_to_body",
 ]
+
+# Closed loop of the case study (controller, reference, simulator, envelope, demo flight).
+from lftgym.systems.uas.closed_loop import (ClosedLoop, Flight, LoopState, Segment,  # noqa: E402
+                                            linear_eom_step)
+from lftgym.systems.uas.controller import (TrackingController, default_controller,  # noqa: E402
+                                           design_controller)
+from lftgym.systems.uas.envelope import default_envelope  # noqa: E402
+from lftgym.systems.uas.flight import run_flight  # noqa: E402
+
+__all__ += ["ClosedLoop", "Flight", "LoopState", "Segment", "TrackingController", "default_controller",
+            "default_envelope", "design_controller", "linear_eom_step", "run_flight"]

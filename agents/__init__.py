@@ -1,0 +1,53 @@
+"""Search agents that drive the lftgym falsification environments.
+
+``agents.make(name, **settings)`` builds an agent; ``agent.run(env, budget, seed)`` returns a
+:class:`~agents.base.FalsificationResult`. Agents import their heavy dependencies (Optuna,
+stable-baselines3) only when they are made.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+from agents.base import Agent, BudgetExceeded, CountingEvaluator, Evaluation, FalsificationResult
+from lftgym.errors import ConfigError
+
+_REGISTRY: dict[str, tuple[str, str, dict]] = {
+    "monte-carlo": ("agents.monte_carlo", "MonteCarlo", {}),
+    "quasi-random": ("agents.monte_carlo", "QuasiRandom", {}),
+    "cmaes": ("agents.cmaes", "CmaEs", {}),
+    "staliro-sa": ("agents.staliro", "SimulatedAnnealing", {}),
+    "staliro-ce": ("agents.staliro", "CrossEntropy", {}),
+    "ppo": ("agents.rl", "RLAgent", {"algo": "ppo"}),
+    "sac": ("agents.rl", "RLAgent", {"algo": "sac"}),
+    "td3": ("agents.rl", "RLAgent", {"algo": "td3"}),
+    "psy-uniform": ("agents.psytaliro", "PsyTaliro", {"optimizer": "uniform-random"}),
+    "psy-annealing": ("agents.psytaliro", "PsyTaliro", {"optimizer": "dual-annealing"}),
+}
+
+NAMES: tuple[str, ...] = tuple(_REGISTRY)
+
+
+def make(name: str, **settings) -> Agent:
+    """Build the agent registered as ``name`` with keyword ``settings``.
+
+    Parameters
+    ----------
+    name : str
+        One of :data:`NAMES`: ``monte-carlo``, ``quasi-random``, ``cmaes``, ``staliro-sa``,
+        ``staliro-ce``, ``ppo``, ``sac``, ``td3``; with the optional extra ``psytaliro``:
+        ``psy-uniform``, ``psy-annealing``.
+    **settings
+        Keyword arguments of the agent's constructor.
+    """
+    if name not in _REGISTRY:
+        raise ConfigError(f"unknown agent {name!r}; known agents: {', '.join(NAMES)}")
+    module, cls, fixed = _REGISTRY[name]
+    clash = set(fixed) & set(settings)
+    if clash:
+        raise ConfigError(f"agent {name!r} fixes {sorted(clash)}; use the matching agent name instead")
+    return getattr(import_module(module), cls)(**fixed, **settings)
+
+
+__all__ = ["Agent", "BudgetExceeded", "CountingEvaluator", "Evaluation", "FalsificationResult",
+           "NAMES", "make"]

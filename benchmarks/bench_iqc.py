@@ -1,0 +1,102 @@
+"""Benchmark of pipeline.iqc: assembly and solve time against LMI size, Clarabel and SCS side by side.
+
+Each case is a random LFT (fixed seed, :func:`pipeline.iqc.examples.random_lft`) with
+rate-bounded SLTV blocks (L = 2), a rectangular norm-bounded Delta_E, disturbance inputs of which
+some are banded white (Omega = 2 pi / 3, poles -0.9, 0.9), up to the case-study size (40 states,
+45 parameter channels in 6 blocks, Delta_E 12 x 13, 13 disturbances, 12 outputs). Every solve runs
+in its own subprocess with a wall-clock limit (the CPU is shared: one solve at a time).
+
+Usage::
+
+    python benchmarks/bench_iqc.py                       # all cases up to "large", both solvers
+    python benchmarks/bench_iqc.py --cases case --timeout 600
+    python benchmarks/bench_iqc.py --methods kyp frequency --solvers CLARABEL SCS
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+CASES = {
+    # name: (nx, parameter block sizes, Delta_E (rows, cols), n_disturbances, n_banded_white, ny)
+    "tiny": (4, [2, 2], (2, 2), 2, 1, 2),
+    "small": (8, [3, 3, 2], (3, 4), 4, 2, 3),
+    "medium": (16, [4, 4, 4, 3], (5, 6), 6, 3, 5),
+    "large": (24, [6, 6, 5, 5, 5], (8, 9), 9, 5, 8),
+    "case": (40, [8, 8, 8, 7, 7, 7], (12, 13), 13, 7, 12),
+}
+
+
+def build(name: str):
+    """The LFT, the descriptions and the signal IQCs of one case."""
+    import numpy as np
+
+    from pipeline.iqc import SLTV, BandedWhite, NormBounded
+    from pipeline.iqc.examples import random_lft
+
+    nx, sizes, (rows, cols), nd, nbw, ny = CASES[name]
+    blocks = {f"rho{i}": r for i, r in enumerate(sizes)}
+    blocks["E"] = max(rows, cols)
+    lft = random_lft(nx, blocks, nd, ny, seed=2026)
+    rng = np.random.default_rng(0)
+    unc = {f"rho{i}": SLTV((-1.0, 1.0), rate=float(rng.uniform(0.05, 0.3)), basis_length=2, pole=-0.5)
+           for i in range(len(sizes))}
+    unc["E"] = NormBounded(0.3, shape=(rows, cols))
+    signals = [BandedWhite(channels=list(range(nd - nbw, nd)), omega=2 * np.pi / 3, poles=(-0.9, 0.9))]
+    return lft, unc, signals
+
+
+def run_one(name: str, solver: str, method: str) -> dict:
+    from pipeline.iqc import analyze
+
+    lft, unc, signals = build(name)
+    t0 = time.perf_counter()
+    res = analyze(lft, unc, solver=solver, signals=signals, method=method)
+    return dict(gamma=res.gamma, verified=res.verified, status=res.status, dim=res.lmi_dim,
+                nvar=res.n_variables, asm=res.assembly_time, solve=res.solve_time,
+                verify=res.verify_time, total=time.perf_counter() - t0, nfreq=res.n_frequencies,
+                solver_status=res.solver_status)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", nargs="+", default=["tiny", "small", "medium", "large"], choices=list(CASES))
+    ap.add_argument("--solvers", nargs="+", default=["CLARABEL", "SCS"])
+    ap.add_argument("--methods", nargs="+", default=["kyp"], choices=["kyp", "frequency"])
+    ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit per solve (s)")
+    ap.add_argument("--one", nargs=3, metavar=("CASE", "SOLVER", "METHOD"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one:
+        print(json.dumps(run_one(*args.one)))
+        return
+    head = (f"{'case':7s} {'method':9s} {'solver':8s} {'dim':>4s} {'nvar':>6s} {'asm s':>7s} "
+            f"{'solve s':>8s} {'total s':>8s} {'gamma':>10s}  status")
+    print(head)
+    print("-" * len(head))
+    for name in args.cases:
+        for method in args.methods:
+            for solver in args.solvers:
+                cmd = [sys.executable, __file__, "--one", name, solver, method]
+                t0 = time.perf_counter()
+                try:
+                    out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
+                    r = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
+                    err = "" if r else (out.stderr.strip().splitlines() or ["?"])[-1][:60]
+                except subprocess.TimeoutExpired:
+                    r, err = None, f"not finished within {args.timeout:.0f} s"
+                if r is None:
+                    print(f"{name:7s} {method:9s} {solver:8s} {'':>4s} {'':>6s} {'':>7s} {'':>8s} "
+                          f"{time.perf_counter() - t0:8.1f} {'-':>10s}  {err}", flush=True)
+                    continue
+                gamma = f"{r['gamma']:.6f}" if r["gamma"] is not None else "None"
+                print(f"{name:7s} {method:9s} {solver:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
+                      f"{r['solve']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
+                      f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''})", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,161 @@
+"""The Coverage environment: spread the nonlinear UAS closed loop over the envelope (Section VI-2)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from lftgym.envs.base import FalsificationEnv, SegmentResult
+from lftgym.envs.pairs import (UAS_BOUNDS, UAS_SIGNALS, uas_absolute, uas_default_envelope,
+                               uas_envelope_columns)
+from lftgym.envs.signals import SignalSet
+from lftgym.errors import ConfigError
+
+#: states whose initial deviation is searched by default (positions only shift the path)
+DEFAULT_INITIAL_STATES = ("p", "q", "r", "u", "v", "w", "phi", "theta", "psi")
+
+
+class Coverage(FalsificationEnv):
+    """Guided closed-loop simulations that spread the samples of the UAS over the envelope.
+
+    ## Description
+
+    The nonlinear UAS closed loop (``ClosedLoop()``) flies from a searched non-zero initial
+    deviation ``x_bar(0)``, with a searched steady wind and searched flight-path-angle and heading
+    histories; turbulence and sensor noise come from the environment's generator (common random
+    numbers, fixed by ``noise_seed``). The objective is the paper's spread
+    ``V = sum_{samples j in H} sum_i (x_bar_ij / w_i)^2``: the squared deviations from trim of the
+    envelope's state variables, each normalised by its envelope width ``w_i = upper_i - lower_i``
+    (so that states in rad, rad/s and m/s weigh alike; the paper's ``V_i`` is the unnormalised
+    sum), summed over the samples that lie inside the envelope H (all its state and input
+    bounds); samples outside H are removed, as in Section VI-2. The final ``info["samples"]``
+    holds the in-envelope samples ``x_bar`` (n, 12) and ``u_bar`` (n, 6) for a coverage database.
+
+    ## Action Space
+
+    ``Box(-1, 1, (n_signals * points,), float32)`` over the signals ``x0_<state>`` (initial
+    deviation; run constants set by the first action), ``wind_n, wind_e, wind_d`` (steady NED
+    wind, m/s; run constants) and ``fpa, heading`` (rad; per segment, from the trim values).
+    The entries of run constants in later actions have no effect.
+
+    ## Observation Space
+
+    ``Box(float32)``: the envelope's state variables mapped onto [-1, 1] (clipped to
+    [-10, 10]), the time fraction, ``log1p(V)`` and the fraction of samples so far inside H.
+
+    ## Rewards
+
+    The increase of ``V`` over the step; they sum to the objective.
+
+    ## Episode End
+
+    After ``n_segments`` steps, or early when the loop diverges (``V`` then keeps its value after
+    the last finite segment). Never truncates.
+
+    ## Arguments
+
+    - ``n_segments`` (10), ``segment_steps`` (25), ``points`` (1), ``interpolation`` ("linear").
+    - ``airspeed`` (25), ``dt`` (0.02), ``turbulence`` ("light"): the closed loop.
+    - ``envelope``: the envelope H over absolute EOM states and inputs (default
+      :func:`lftgym.systems.uas.default_envelope`).
+    - ``initial_states``: states whose initial deviation is searched (default: all but positions);
+      their default box is ``initial_fraction`` (0.25) of the envelope about trim.
+    - ``signals``: mapping name -> (lower, upper) replacing the default boxes (names
+      ``x0_<state>``, ``wind_n``, ``wind_e``, ``wind_d``, ``fpa``, ``heading``); a signal left out
+      is not searched and held at 0 (trim).
+    - ``noise_seed`` (0).
+    """
+
+    def __init__(self, *, n_segments: int = 10, segment_steps: int = 25, airspeed: float = 25.0,
+                 dt: float = 0.02, turbulence="light", envelope=None,
+                 initial_states: Sequence[str] = DEFAULT_INITIAL_STATES, initial_fraction: float = 0.25,
+                 signals: Mapping[str, Sequence[float]] | None = None, points: int = 1,
+                 interpolation: str = "linear", noise_seed: int | None = 0) -> None:
+        from lftgym.systems.uas.closed_loop import ClosedLoop
+        from lftgym.systems.uas.eom import STATE_NAMES
+        self.loop = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence)
+        self.envelope = uas_default_envelope() if envelope is None else envelope
+        self._cols = uas_envelope_columns(self.envelope)
+        self._states = self._cols < 12
+        unknown = [s for s in initial_states if s not in STATE_NAMES]
+        if unknown:
+            raise ConfigError(f"unknown initial state(s) {unknown}; the UAS states are {list(STATE_NAMES)}")
+        if not 0.0 <= initial_fraction <= 1.0:
+            raise ConfigError(f"initial_fraction must lie in [0, 1], got {initial_fraction}")
+        trim = self.loop.trim.x
+        defaults = {}
+        for name in initial_states:
+            i = STATE_NAMES.index(name)
+            if name in self.envelope.names:      # a fraction of the envelope, about trim
+                lo, hi = self.envelope.bounds()[name]
+                defaults[f"x0_{name}"] = (initial_fraction * (lo - trim[i]), initial_fraction * (hi - trim[i]))
+            else:
+                defaults[f"x0_{name}"] = (-initial_fraction, initial_fraction)
+        defaults.update(UAS_BOUNDS)
+        allowed = tuple(f"x0_{s}" for s in STATE_NAMES) + UAS_SIGNALS
+        constants = tuple(n for n in allowed if n.startswith("x0_")) + ("wind_n", "wind_e", "wind_d")
+        signal_set = SignalSet.from_bounds(
+            defaults if signals is None else dict(signals), allowed=allowed, constant=constants,
+            initial={"fpa": float(self.loop.trim.flight_path_angle), "heading": 0.0},
+            segment_steps=segment_steps, points=points, interpolation=interpolation)
+        self._x0_cols = [(j, STATE_NAMES.index(n[3:])) for j, n in enumerate(signal_set.names)
+                         if n.startswith("x0_")]
+        self._signal_cols = {n: signal_set.names.index(n) for n in UAS_SIGNALS if n in signal_set.names}
+        x_cols = self._cols[self._states]
+        self._weights = 1.0 / np.maximum(self.envelope.width[self._states], 1e-12) ** 2
+        self._x_cols = x_cols
+        super().__init__(signals=signal_set, n_segments=n_segments, obs_state_dim=x_cols.size,
+                         n_norms=2, noise_seed=noise_seed, collect_samples=True)
+
+    def _draw_noise(self, rng):
+        return {"turbulence": rng.standard_normal((self.horizon, 3)),
+                "sensor": rng.standard_normal((self.horizon, self.loop.n_meas))}
+
+    def _initial(self, batch):
+        return self.loop.initial_state(batch)
+
+    def _signal(self, values, name):
+        col = self._signal_cols.get(name)
+        return np.zeros(values.shape[:2]) if col is None else values[:, :, col]
+
+    def _advance(self, state, values, segment, noise):
+        import dataclasses
+        batch, steps = values.shape[:2]
+        start = segment * self.segment_steps
+        if segment == 0:
+            x0 = np.zeros((batch, 12))
+            for j, i in self._x0_cols:
+                x0[:, i] = values[:, 0, j]
+            state = self.loop.initial_state(batch, x0)
+        wind = np.stack([self._signal(values, n)[:, 0] for n in ("wind_n", "wind_e", "wind_d")], axis=1)
+        window = slice(start, start + steps)
+        state, seg = self.loop.advance(
+            dataclasses.replace(state, step=start), steps=steps, fpa=self._signal(values, "fpa"),
+            heading=self._signal(values, "heading"), steady_wind=wind,
+            turbulence_noise=np.broadcast_to(noise["turbulence"][window], (batch, steps, 3)),
+            sensor_noise=np.broadcast_to(noise["sensor"][window], (batch, steps, self.loop.n_meas)))
+        z = uas_absolute(self.loop, seg.x_bar, seg.u_bar, self._cols)
+        inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
+        spread = np.sum(seg.x_bar[:, :, self._x_cols] ** 2 * self._weights, axis=2)
+        sums = {"spread": np.sum(np.where(inside, spread, 0.0), axis=1),
+                "inside": inside.sum(axis=1).astype(float), "samples": np.full(batch, float(steps))}
+        result = SegmentResult(sums, seg.diverged, ~inside.all(axis=1),
+                               samples={"x_bar": seg.x_bar, "u_bar": seg.u_bar}, keep=inside)
+        return state, result
+
+    def _objective(self, sums):
+        fraction = sums["inside"] / np.maximum(sums["samples"], 1.0)
+        return sums["spread"].copy(), {"spread": sums["spread"].copy(), "n_inside": sums["inside"].copy(),
+                                       "fraction_inside": fraction}
+
+    def _observe_state(self, state):
+        trim = self.loop.trim.x[self._x_cols]
+        center = self.envelope.center[self._states]
+        half = np.maximum(0.5 * self.envelope.width[self._states], 1e-12)
+        return (state.x_bar[:, self._x_cols] + trim - center) / half
+
+    def _norm_features(self, sums, batch):
+        if not sums:
+            return np.zeros((batch, 2))
+        return np.stack([np.log1p(sums["spread"]), sums["inside"] / self.horizon], axis=1)

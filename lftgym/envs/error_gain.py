@@ -1,0 +1,163 @@
+"""The ErrorGain environment: falsify the l2 gain of a reference-minus-model error system (eq. (14))."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from lftgym.envs.base import FalsificationEnv, SegmentResult
+from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair
+from lftgym.envs.signals import SignalSet
+from lftgym.errors import ConfigError
+
+#: below this input energy the ratio is reported as 0 (no input has entered yet)
+MIN_INPUT_ENERGY = 1e-300
+
+
+def make_pair(pair: str | ErrorPair, **kwargs) -> ErrorPair:
+    """Build a pair from its kind and keyword arguments (see :class:`ErrorGain`)."""
+    if isinstance(pair, ErrorPair):
+        if kwargs:
+            raise ConfigError(f"options {sorted(kwargs)} apply to a pair kind, not to a pair object")
+        return pair
+    if pair == "lti":
+        if "reference" not in kwargs or "model" not in kwargs:
+            raise ConfigError("pair='lti' needs reference=(A, B, C, D) and model=(A, B, C, D)")
+        return LTIPair(kwargs.pop("reference"), kwargs.pop("model"), **kwargs)
+    if pair == "small":
+        from lftgym.systems import small
+        system = kwargs.pop("system", "pendulum")
+        if isinstance(system, str):
+            makers = {"pendulum": small.pendulum, "duffing": small.duffing, "academic": small.academic}
+            if system not in makers:
+                raise ConfigError(f"unknown small system {system!r}; use one of {sorted(makers)}")
+            system = makers[system]()
+        return SmallSystemPair(system, **kwargs)
+    if pair == "uas":
+        from lftgym.envs.pairs import UASPair
+        return UASPair(**kwargs)
+    raise ConfigError(f"unknown pair {pair!r}; use 'uas', 'lti', 'small' or an ErrorPair")
+
+
+class ErrorGain(FalsificationEnv):
+    """Falsification of the l2-induced norm of the error between a reference and a model.
+
+    ## Description
+
+    A reference system and a model system start from zero deviation and are driven by the same
+    disturbance ``d`` over ``n_segments * segment_steps`` samples; the objective (to maximise) is
+    the paper's eq. (14) ratio ``||delta y||_l2 / ||d||_l2`` over the horizon, where
+    ``delta y = y_reference - y_model``. Any lower bound found this way bounds the dynamic
+    uncertainty Delta_E from below (Section V-A).
+
+    Pairs (``pair``):
+
+    - ``"uas"`` (default): the nonlinear UAS closed loop against the closed loop the IQC analysis
+      sees (EOM replaced by the linearised EOM, m = 0, or a PolyLPV in quasi-LPV form; the other
+      subsystems linearised at trim); ``y = x_bar``. Searched by default: the steady wind
+      ``wind_n, wind_e, wind_d``; optionally the flight-path-angle and heading histories
+      ``fpa, heading``. Turbulence and sensor noise are drawn from the environment's generator
+      at fixed intensity (common random numbers). Well-posedness: ``d`` is the closed loop's
+      scaled disturbance (steady wind + turbulence + sensor noise); since the turbulence and noise
+      enter at fixed intensity, ``||d||`` is bounded below for every searched input, so the ratio
+      stays bounded even when the maneuver (which is not part of ``d``) is searched.
+    - ``"lti"``: two discrete LTI systems (``reference``, ``model``); ``d`` is the searched signal
+      (one bounded value per channel and segment); an exact answer exists
+      (:func:`lftgym.envs.exact_gain`).
+    - ``"small"``: a small nonlinear system (``system="pendulum" | "duffing" | "academic"`` or a
+      SmallSystem) against ``model="linear"`` or a PolyLPV (``scheduling`` optional); ``d`` is the
+      input deviation.
+    - an :class:`lftgym.envs.pairs.ErrorPair` instance.
+
+    ## Action Space
+
+    ``Box(-1, 1, (n_signals * points,), float32)``: the next segment's control points, mapped
+    affinely onto each searched signal's bounds.
+
+    ## Observation Space
+
+    ``Box(float32)``: the normalised states of both systems (clipped to [-10, 10]), the time
+    fraction, and ``log1p`` of the running norms ``||delta y||`` and ``||d||``.
+
+    ## Rewards
+
+    The increase of the running ratio over the step; the rewards of an episode sum to the objective.
+
+    ## Episode End
+
+    Terminates after ``n_segments`` steps, or early when a system diverges (non-finite values or
+    states beyond the pair's bound); a diverged run keeps the ratio of its last finite segment.
+    Never truncates.
+
+    ## Arguments
+
+    - ``pair``: see above; further keyword arguments go to the pair (``reference``, ``model``,
+      ``system``, ``scheduling``, ``dt``, ``substeps``, ``airspeed``, ``turbulence``, ...).
+    - ``n_segments`` (10), ``segment_steps`` (25): decision steps and samples per step.
+    - ``signals``: mapping name -> (lower, upper) of the searched signals (default: the pair's).
+    - ``points`` (1), ``interpolation`` ("hold" or "linear"; default: "linear" for the UAS,
+      "hold" otherwise): the parametrisation per segment.
+    - ``noise_seed`` (0): seed of the unsearched randomness (``reset(seed=...)`` replaces it).
+    """
+
+    def __init__(self, *, pair: str | ErrorPair = "uas", n_segments: int = 10, segment_steps: int = 25,
+                 signals: Mapping[str, Sequence[float]] | None = None, points: int = 1,
+                 interpolation: str | None = None, noise_seed: int | None = 0, **pair_kwargs) -> None:
+        self.pair = make_pair(pair, **pair_kwargs)
+        bounds = dict(self.pair.default_bounds if signals is None else signals)
+        signal_set = SignalSet.from_bounds(bounds, allowed=self.pair.signal_names,
+                                           initial=self.pair.initial_values,
+                                           constant=self.pair.constant_signals,
+                                           segment_steps=segment_steps, points=points,
+                                           interpolation=interpolation or self.pair.default_interpolation)
+        self._columns = [self.pair.signal_names.index(n) for n in signal_set.names]
+        super().__init__(signals=signal_set, n_segments=n_segments, obs_state_dim=self.pair.obs_dim,
+                         n_norms=2, noise_seed=noise_seed)
+
+    def full_signals(self, values: np.ndarray) -> np.ndarray:
+        """All of the pair's signals from the searched ones (unsearched ones held at 0)."""
+        full = np.zeros(values.shape[:-1] + (len(self.pair.signal_names),))
+        full[..., self._columns] = values
+        return full
+
+    def _draw_noise(self, rng):
+        return self.pair.draw_noise(rng, self.horizon)
+
+    def _initial(self, batch):
+        return self.pair.initial(batch)
+
+    def _advance(self, state, values, segment, noise):
+        state, seg = self.pair.advance(state, self.full_signals(values), segment * self.segment_steps,
+                                       noise)
+        sums = {"error_sq": np.sum(seg.dy ** 2, axis=(1, 2)), "input_sq": np.sum(seg.d ** 2, axis=(1, 2))}
+        return state, SegmentResult(sums, seg.diverged, seg.left_envelope)
+
+    def _objective(self, sums):
+        error = np.sqrt(sums["error_sq"])
+        inputs = np.sqrt(sums["input_sq"])
+        ratio = np.where(sums["input_sq"] > MIN_INPUT_ENERGY, error / np.where(inputs > 0, inputs, 1.0), 0.0)
+        return ratio, {"error_norm": error, "input_norm": inputs}
+
+    def _observe_state(self, state):
+        return self.pair.observe(state)
+
+    def _norm_features(self, sums, batch):
+        if not sums:
+            return np.zeros((batch, 2))
+        return np.log1p(np.sqrt(np.stack([sums["error_sq"], sums["input_sq"]], axis=1)))
+
+
+def lti_error_gain(reference, model, n_segments: int, segment_steps: int) -> ErrorGain:
+    """The ErrorGain environment of two discrete LTI systems (the benchmark with an exact answer).
+
+    Parameters
+    ----------
+    reference, model : (A, B, C, D) tuples of discrete-time matrices, or discrete StateSpace
+        Equal input and output sizes.
+    n_segments, segment_steps : int
+        The searched disturbance has one value per input channel and segment, in [-1, 1], held over
+        the segment's ``segment_steps`` samples; the horizon is ``n_segments * segment_steps``
+        samples from zero state, and both l2 norms of eq. (14) are taken over those samples.
+    """
+    return ErrorGain(pair=LTIPair(reference, model), n_segments=n_segments, segment_steps=segment_steps)

@@ -1,0 +1,398 @@
+"""Pairs (reference system, model system) compared by the ErrorGain environment.
+
+A pair simulates both systems from zero initial deviation under the same input and returns, per
+segment, the output error ``delta y`` and the disturbance ``d`` that entered (eq. (14)). The
+small protocol :class:`ErrorPair` is all that :class:`lftgym.envs.error_gain.ErrorGain` needs:
+
+- ``signal_names``, ``default_bounds``: the signals the pair accepts and their default search box;
+  a signal that is not searched is held at 0 (its nominal value); ``initial_values`` and
+  ``constant_signals`` (optional) as in :class:`lftgym.envs.signals.Signal`;
+- ``draw_noise(rng, horizon)``: the randomness that is not searched (common to a batch);
+- ``initial(batch)``, ``advance(state, signals, start, noise)``, ``observe(state)``.
+
+Pairs here: :class:`LTIPair` (two discrete LTI systems, the benchmark with an exact answer) and
+:class:`SmallSystemPair` (a small nonlinear system against its linearisation or a polynomial LPV
+model simulated quasi-LPV) and :class:`UASPair` (the UAS closed loop against its model closed
+loop; the UAS case study is imported only when one is built).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from lftgym.errors import ConfigError, ShapeError
+from lftgym.integrate import rk4_step
+from lftgym.linearize import linearize
+from lftgym.polylpv import PolyLPV
+from lftgym.statespace import StateSpace
+from lftgym.systems.small import SmallSystem
+
+Scheduling = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class PairSegment:
+    """One simulated segment of a pair: ``dy`` (batch, steps, ny), ``d`` (batch, steps, nd),
+    ``diverged`` and ``left_envelope`` (batch,) flags."""
+
+    dy: np.ndarray
+    d: np.ndarray
+    diverged: np.ndarray
+    left_envelope: np.ndarray
+
+
+class ErrorPair(ABC):
+    """The protocol of a (reference, model) pair; see the module docstring."""
+
+    signal_names: tuple[str, ...]
+    default_bounds: dict[str, tuple[float, float]]
+    obs_dim: int
+    dt: float
+    #: start values of interpolated signals, and the names of run constants (see signals.Signal)
+    initial_values: dict[str, float] = {}
+    constant_signals: tuple[str, ...] = ()
+    #: the parametrisation used when the environment is not told one
+    default_interpolation: str = "hold"
+
+    def draw_noise(self, rng: np.random.Generator, horizon: int) -> Any:
+        """Unsearched randomness over ``horizon`` samples (none by default)."""
+        return None
+
+    @abstractmethod
+    def initial(self, batch: int) -> dict[str, np.ndarray]:
+        """Zero-deviation initial state of both systems for ``batch`` rows."""
+
+    @abstractmethod
+    def advance(self, state: dict[str, np.ndarray], signals: np.ndarray, start: int,
+                noise: Any) -> tuple[dict[str, np.ndarray], PairSegment]:
+        """Simulate ``signals.shape[1]`` samples from sample index ``start`` (all rows)."""
+
+    @abstractmethod
+    def observe(self, state: dict[str, np.ndarray]) -> np.ndarray:
+        """Normalised states of both systems, shape (batch, obs_dim)."""
+
+
+def as_discrete(system, name: str) -> StateSpace:
+    """A discrete :class:`StateSpace` from a StateSpace or an ``(A, B, C, D)`` tuple (dt = 1)."""
+    if isinstance(system, StateSpace):
+        if system.dt is None:
+            raise ConfigError(f"the {name} system is continuous; pass system.discretize(dt)")
+        return system
+    try:
+        A, B, C, D = system
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"the {name} system must be a StateSpace or an (A, B, C, D) tuple") from exc
+    return StateSpace(A, B, C, D, 1.0)
+
+
+def _horizon_scale(A: np.ndarray, B: np.ndarray, steps: int = 100) -> np.ndarray:
+    """RMS state response to unit white input over ``steps`` samples (finite-horizon Gramian)."""
+    W, M = np.zeros_like(A), B.copy()
+    with np.errstate(all="ignore"):
+        for _ in range(steps):
+            W = W + M @ M.T
+            M = A @ M
+    scale = np.sqrt(np.abs(np.diag(W)))
+    return np.where(np.isfinite(scale) & (scale > 1e-12), scale, 1.0)
+
+
+class LTIPair(ErrorPair):
+    """Two discrete LTI systems with the same inputs and outputs, driven by the searched ``d``.
+
+    Both are simulated as one block-diagonal error system
+    ``x(k+1) = diag(A_r, A_m) x + [B_r; B_m] d``, ``delta y = [C_r, -C_m] x + (D_r - D_m) d``.
+
+    Parameters
+    ----------
+    reference, model : StateSpace or (A, B, C, D)
+        Discrete-time systems with equal input and output sizes (tuples are taken with dt = 1).
+    input_names : sequence of str, optional
+        Names of the disturbance channels (default ``d0, d1, ...``).
+    divergence_bound : float
+        A row whose state exceeds this magnitude is flagged as diverged.
+    """
+
+    def __init__(self, reference, model, *, input_names: Sequence[str] | None = None,
+                 divergence_bound: float = 1e8) -> None:
+        ref, mod = as_discrete(reference, "reference"), as_discrete(model, "model")
+        if ref.nu != mod.nu or ref.ny != mod.ny:
+            raise ShapeError(f"the model has {mod.nu} input(s) and {mod.ny} output(s) but the reference "
+                             f"has {ref.nu} and {ref.ny}; both must take the same d and give the same y")
+        if not np.isclose(ref.dt, mod.dt):
+            raise ConfigError(f"reference and model sample times differ: {ref.dt} and {mod.dt}")
+        self.reference, self.model, self.dt = ref, mod, float(ref.dt)
+        names = tuple(input_names) if input_names is not None else tuple(f"d{i}" for i in range(ref.nu))
+        if len(names) != ref.nu:
+            raise ConfigError(f"{len(names)} input names for {ref.nu} input channels")
+        self.signal_names = names
+        self.default_bounds = {n: (-1.0, 1.0) for n in names}
+        n = ref.n + mod.n
+        self.A = np.zeros((n, n))
+        self.A[:ref.n, :ref.n], self.A[ref.n:, ref.n:] = ref.A, mod.A
+        self.B = np.vstack([ref.B, mod.B])
+        self.C = np.hstack([ref.C, -mod.C])
+        self.D = ref.D - mod.D
+        self.obs_dim = n
+        self.divergence_bound = float(divergence_bound)
+        self._scale = _horizon_scale(self.A, self.B)
+
+    def error_system(self) -> StateSpace:
+        """The error system from d to delta y as one discrete StateSpace."""
+        return StateSpace(self.A, self.B, self.C, self.D, self.dt)
+
+    def initial(self, batch: int) -> dict[str, np.ndarray]:
+        return {"x": np.zeros((batch, self.A.shape[0]))}
+
+    def advance(self, state, signals, start, noise):
+        x = state["x"]
+        steps = signals.shape[1]
+        dy = np.empty(signals.shape[:2] + (self.C.shape[0],))
+        bd, dd = signals @ self.B.T, signals @ self.D.T
+        peak = np.zeros(x.shape[0])
+        for k in range(steps):
+            dy[:, k] = x @ self.C.T + dd[:, k]
+            x = x @ self.A.T + bd[:, k]
+            peak = np.maximum(peak, np.max(np.abs(x), axis=1))
+        diverged = ~(peak <= self.divergence_bound)
+        return {"x": x}, PairSegment(dy, signals, diverged, np.zeros(x.shape[0], dtype=bool))
+
+    def observe(self, state):
+        return state["x"] / self._scale
+
+
+def default_scheduling(model: PolyLPV, variable_names: Sequence[str]) -> Scheduling:
+    """rho = the model's own deviation variables named by ``model.param_names`` (quasi-LPV)."""
+    names = list(variable_names)
+    missing = [p for p in model.param_names if p not in names]
+    if missing:
+        raise ConfigError(f"the PolyLPV parameters {missing} are not variables of the system "
+                          f"{names}; pass scheduling=callable(x_bar, u_bar) -> rho")
+    idx = [names.index(p) for p in model.param_names]
+    return lambda x, u: np.concatenate([x, u], axis=-1)[..., idx]
+
+
+class SmallSystemPair(ErrorPair):
+    """A small nonlinear system (RK4) against its linearisation or a PolyLPV model (quasi-LPV).
+
+    All signals are deviations from the operating point ``(x0, u0)``: the searched signals are the
+    input deviations ``u_bar`` (default box: the envelope's input bounds minus ``u0``) and
+    ``d = u_bar``. The reference is ``x' = f(x0 + x_bar, u0 + u_bar)`` integrated by RK4 with
+    ``substeps`` per sample; the model is ``x_bar(k+1) = A_d x_bar + B_d u_bar`` (ZOH of the
+    linearisation, eq. (4)) with ``y_bar = C x_bar + D u_bar``, or a PolyLPV
+    ``[x_bar(k+1); y_bar(k)] = M(rho(k)) [x_bar; u_bar]`` with ``rho = scheduling(x_bar, u_bar)``
+    computed from the model's own state. Outputs ``y_bar = h(x, u) - h(x0, u0)`` are compared; a
+    PolyLPV without output rows (ny = 0) is compared on the state (``y = x_bar`` for both).
+
+    Parameters
+    ----------
+    system : SmallSystem
+    model : "linear" or PolyLPV
+    scheduling : callable, optional
+        ``(x_bar, u_bar) -> rho``; default: the deviations named by the PolyLPV's ``param_names``.
+    dt : float
+        Sample time.
+    substeps : int
+        RK4 steps per sample for the reference.
+    divergence_factor : float
+        A row whose state deviation exceeds this many envelope widths is flagged as diverged.
+    """
+
+    def __init__(self, system: SmallSystem, *, model: str | PolyLPV = "linear",
+                 scheduling: Scheduling | None = None, dt: float = 0.05, substeps: int = 4,
+                 divergence_factor: float = 1e3) -> None:
+        sys_ = system.system
+        self.small, self.dt, self.substeps = system, float(dt), int(substeps)
+        if not self.dt > 0 or self.substeps < 1:
+            raise ConfigError(f"need dt > 0 and substeps >= 1, got dt={dt}, substeps={substeps}")
+        self.x0, self.u0 = np.asarray(system.x0, float), np.asarray(system.u0, float)
+        self.y0 = np.asarray(sys_.h(self.x0, self.u0), float)
+        env = system.envelope
+        self.signal_names = sys_.input_names
+        self.default_bounds = {n: (lo - u0, hi - u0) for n, u0, (lo, hi) in
+                               zip(sys_.input_names, self.u0, (env.bounds()[n] for n in sys_.input_names))}
+        self.compare_state = False
+        if isinstance(model, str):
+            if model != "linear":
+                raise ConfigError(f"unknown model {model!r}; use 'linear' or a PolyLPV")
+            lin = linearize(sys_, self.x0, self.u0).discretize(self.dt)
+            self._model_step = lambda x, u: (x @ lin.A.T + u @ lin.B.T, x @ lin.C.T + u @ lin.D.T)
+        elif isinstance(model, PolyLPV):
+            if model.nx != sys_.n or model.nu != sys_.nu:
+                raise ShapeError(f"the PolyLPV has nx={model.nx}, nu={model.nu} but the system has "
+                                 f"n={sys_.n}, nu={sys_.nu}")
+            if model.ny not in (0, sys_.ny):
+                raise ShapeError(f"the PolyLPV has {model.ny} outputs but the system has {sys_.ny}; "
+                                 "give it the system's outputs or none (then states are compared)")
+            self.compare_state = model.ny == 0
+            rho = scheduling or default_scheduling(model, sys_.variable_names)
+            self._model_step = lambda x, u: model.step(x, u, rho(x, u))
+        else:
+            raise ConfigError(f"model must be 'linear' or a PolyLPV, got {type(model).__name__}")
+        xi = env.index(sys_.state_names)
+        self._half = np.maximum(0.5 * env.width[xi], 1e-12)
+        self._limit = divergence_factor * 2.0 * self._half
+        self._env_idx = env.index(sys_.variable_names)
+        self.obs_dim = 2 * sys_.n
+
+    def _f(self, x, u):
+        return self.small.system.f(self.x0 + x, self.u0 + u)
+
+    def initial(self, batch: int) -> dict[str, np.ndarray]:
+        n = self.small.system.n
+        return {"x_ref": np.zeros((batch, n)), "x_mod": np.zeros((batch, n))}
+
+    def advance(self, state, signals, start, noise):
+        sys_, env = self.small.system, self.small.envelope
+        xr, xm = state["x_ref"], state["x_mod"]
+        batch, steps = signals.shape[:2]
+        dy = np.empty((batch, steps, sys_.n if self.compare_state else sys_.ny))
+        peak = np.zeros(batch)
+        left = np.zeros(batch, dtype=bool)
+        lower, upper = env.lower[self._env_idx], env.upper[self._env_idx]
+        for k in range(steps):
+            u = signals[:, k]
+            z = np.concatenate([self.x0 + xr, self.u0 + u], axis=1)
+            left |= np.any((z < lower) | (z > upper), axis=1)
+            xm_next, ym = self._model_step(xm, u)
+            yr = xr if self.compare_state else sys_.h(self.x0 + xr, self.u0 + u) - self.y0
+            dy[:, k] = yr - (xm if self.compare_state else ym)
+            xr, xm = rk4_step(self._f, xr, u, self.dt, self.substeps), xm_next
+            peak = np.maximum(peak, np.max(np.maximum(np.abs(xr), np.abs(xm)) / self._limit, axis=1))
+        diverged = ~(peak <= 1.0)
+        return {"x_ref": xr, "x_mod": xm}, PairSegment(dy, signals, diverged, left)
+
+    def observe(self, state):
+        return np.concatenate([state["x_ref"] / self._half, state["x_mod"] / self._half], axis=1)
+
+
+UAS_SIGNALS = ("wind_n", "wind_e", "wind_d", "fpa", "heading")
+#: default search box of the UAS signals: steady wind (m/s) as in the default envelope's
+#: scenarios (horizontal up to 3 m/s), FPA and heading (rad) moderate enough that the default
+#: tracking controller follows segment-to-segment changes (wider boxes make many runs diverge)
+UAS_BOUNDS = {"wind_n": (-3.0, 3.0), "wind_e": (-3.0, 3.0), "wind_d": (-1.0, 1.0),
+              "fpa": (-0.05, 0.05), "heading": (-0.2, 0.2)}
+
+
+def uas_envelope_columns(envelope) -> np.ndarray:
+    """Columns of ``z = [x (12); u (6)]`` (absolute EOM states and inputs) of each envelope variable."""
+    from lftgym.systems.uas.eom import INPUT_NAMES, STATE_NAMES
+    names = list(STATE_NAMES + INPUT_NAMES)
+    unknown = [n for n in envelope.names if n not in names]
+    if unknown:
+        raise ConfigError(f"envelope variable(s) {unknown} are not UAS EOM states or inputs {names}")
+    return np.array([names.index(n) for n in envelope.names])
+
+
+def uas_absolute(loop, x_bar: np.ndarray, u_bar: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The envelope variables (absolute values, columns ``cols`` of ``[x; u]``) from deviations."""
+    z = np.concatenate([x_bar + loop.trim.x, u_bar + loop.trim.u], axis=-1)
+    return z[..., cols]
+
+
+def uas_default_envelope():
+    """The case study's envelope H (:func:`lftgym.systems.uas.default_envelope`)."""
+    from lftgym.systems.uas.envelope import default_envelope
+    return default_envelope()
+
+
+class UASPair(ErrorPair):
+    """The nonlinear UAS closed loop against the model closed loop that the IQC analysis sees.
+
+    The reference is ``ClosedLoop()`` (nonlinear EOM, aerodynamics, propulsion, actuators); the
+    model is ``ClosedLoop(eom_step=..., linear_subsystems=True)``: the EOM replaced by its
+    discrete linearisation ``A_d x_bar + B_d u_bar`` (``model="linear"``, m = 0) or by a PolyLPV
+    stepped quasi-LPV (``rho = scheduling(x_bar, u_bar)`` from the model's own state), and the
+    other subsystems linearised at trim; same controller, wind filters and sensors. Both are
+    driven by the same steady wind, turbulence and sensor noise and the same reference maneuver;
+    the output is ``x_bar`` and ``d`` is the closed loop's scaled disturbance (18 channels).
+
+    Signals: ``wind_n, wind_e, wind_d`` (steady NED wind, m/s; run constants set by the first
+    action) and ``fpa, heading`` (reference flight-path angle and heading, rad; start at the
+    trim values and, by default, are interpolated linearly between control points, so the turn
+    rate stays finite). The wind is held over each closed-loop segment call; with the default
+    run-constant wind it is steady over the whole run. Turbulence and sensor noise: standard normal sequences drawn once per run from
+    the environment's generator at the loop's fixed intensity (common to all rows).
+
+    Parameters
+    ----------
+    airspeed, dt, turbulence :
+        As for :class:`lftgym.systems.uas.closed_loop.ClosedLoop`.
+    model : "linear" or PolyLPV
+        The EOM model (a PolyLPV with nx = 12, nu = 6 acting on deviations).
+    scheduling : callable, optional
+        ``(x_bar, u_bar) -> rho``; default: the deviations named by the PolyLPV's parameters.
+    envelope : Envelope, optional
+        The envelope H over absolute EOM states and inputs (default
+        :func:`lftgym.systems.uas.default_envelope`): the observation maps its state variables
+        onto [-1, 1] and ``left_envelope`` flags reference samples outside it.
+    """
+
+    def __init__(self, *, airspeed: float = 25.0, dt: float = 0.02, turbulence="light",
+                 model: str | PolyLPV = "linear", scheduling: Scheduling | None = None,
+                 envelope=None) -> None:
+        from lftgym.systems.uas.closed_loop import ClosedLoop, linear_eom_step
+        from lftgym.systems.uas.eom import INPUT_NAMES, STATE_NAMES
+        self.reference = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence)
+        if isinstance(model, str):
+            if model != "linear":
+                raise ConfigError(f"unknown model {model!r}; use 'linear' or a PolyLPV")
+            step = linear_eom_step(airspeed, dt)
+        elif isinstance(model, PolyLPV):
+            if model.nx != 12 or model.nu != 6:
+                raise ShapeError(f"the PolyLPV must model the EOM (nx=12, nu=6), got nx={model.nx}, "
+                                 f"nu={model.nu}")
+            rho = scheduling or default_scheduling(model, STATE_NAMES + INPUT_NAMES)
+            step = lambda x, u: model.step(x, u, rho(x, u))[0]  # noqa: E731
+        else:
+            raise ConfigError(f"model must be 'linear' or a PolyLPV, got {type(model).__name__}")
+        self.model = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence, eom_step=step,
+                                linear_subsystems=True)
+        self.dt = self.reference.dt
+        self.signal_names = UAS_SIGNALS
+        self.default_bounds = dict(UAS_BOUNDS)
+        self.initial_values = {"fpa": float(self.reference.trim.flight_path_angle), "heading": 0.0}
+        self.constant_signals = ("wind_n", "wind_e", "wind_d")
+        self.default_interpolation = "linear"       # a held heading would jump: infinite turn rate
+        self.envelope = uas_default_envelope() if envelope is None else envelope
+        self._cols = uas_envelope_columns(self.envelope)
+        self._states = self._cols < 12
+        self._half = np.maximum(0.5 * self.envelope.width, 1e-12)
+        self.obs_dim = 2 * int(self._states.sum())
+
+    def draw_noise(self, rng, horizon):
+        return {"turbulence": rng.standard_normal((horizon, 3)),
+                "sensor": rng.standard_normal((horizon, self.reference.n_meas))}
+
+    def initial(self, batch):
+        return {"ref": self.reference.initial_state(batch), "mod": self.model.initial_state(batch)}
+
+    def _run(self, loop, state, signals, start, noise):
+        import dataclasses
+        batch, steps = signals.shape[:2]
+        window = slice(start, start + steps)
+        return loop.advance(dataclasses.replace(state, step=start), steps=steps,
+                            fpa=signals[:, :, 3], heading=signals[:, :, 4],
+                            steady_wind=signals[:, :, :3].mean(axis=1),
+                            turbulence_noise=np.broadcast_to(noise["turbulence"][window], (batch, steps, 3)),
+                            sensor_noise=np.broadcast_to(noise["sensor"][window],
+                                                         (batch, steps, loop.n_meas)))
+
+    def advance(self, state, signals, start, noise):
+        ref_state, ref_seg = self._run(self.reference, state["ref"], signals, start, noise)
+        mod_state, mod_seg = self._run(self.model, state["mod"], signals, start, noise)
+        z = uas_absolute(self.reference, ref_seg.x_bar, ref_seg.u_bar, self._cols)
+        left = ~np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=(1, 2))
+        return ({"ref": ref_state, "mod": mod_state},
+                PairSegment(ref_seg.x_bar - mod_seg.x_bar, ref_seg.d, ref_seg.diverged | mod_seg.diverged,
+                            left))
+
+    def observe(self, state):
+        cols, trim = self._cols[self._states], self.reference.trim.x
+        center, half = self.envelope.center[self._states], self._half[self._states]
+        return np.concatenate([(state["ref"].x_bar[:, cols] + trim[cols] - center) / half,
+                               (state["mod"].x_bar[:, cols] + trim[cols] - center) / half], axis=1)

@@ -1,0 +1,91 @@
+"""The training data of a parameter reduction: checked samples of z_bar, rho = W1 z_bar, and a split."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lftgym._checks import as_finite_array
+from lftgym.errors import ConfigError, ShapeError
+from lftgym.polylpv import PolyLPV
+
+
+@dataclass(frozen=True)
+class ReductionData:
+    """Samples ``w = z_bar`` with their scheduling parameters and a train/validation split.
+
+    Attributes
+    ----------
+    z : array, shape (N, n + nu)
+        The data set Xi of the paper (samples as rows).
+    rho : array, shape (N, l)
+        ``W1 w`` for each sample, eq. (10).
+    train, val : int arrays
+        Row indices of the training and validation samples.
+    """
+
+    z: np.ndarray
+    rho: np.ndarray
+    train: np.ndarray
+    val: np.ndarray
+
+
+def check_reduction_inputs(lpv: PolyLPV, W1, m: int) -> np.ndarray:
+    """Validate the LPV system, the fixed layer ``W1`` and ``m``; return ``W1`` as an array."""
+    if not isinstance(lpv, PolyLPV):
+        raise ShapeError(f"lpv must be a lftgym.PolyLPV, got {type(lpv).__name__}")
+    W1 = as_finite_array(W1, "W1", ndim=2)
+    l, width = lpv.n_params, lpv.nx + lpv.nu
+    if W1.shape != (l, width):
+        raise ShapeError(f"W1 must have shape (l, n + nu) = ({l}, {width}) to map z_bar = [x; u] "
+                         f"to the {l} scheduling parameters, got {W1.shape}")
+    if not isinstance(m, (int, np.integer)) or not 1 <= m < l:
+        raise ConfigError(f"m must be an integer with 1 <= m < l = {l} (a reduction needs fewer "
+                          f"parameters than the LPV system's {l}), got m = {m!r}")
+    return W1
+
+
+def prepare_data(lpv: PolyLPV, W1, data, *, m: int, val_fraction: float, min_train: int,
+                 seed: int | None) -> ReductionData:
+    """Check and split the data set for a reduction to ``m`` parameters.
+
+    Parameters
+    ----------
+    lpv : PolyLPV
+        The l-parameter system, acting on ``[x; u]``.
+    W1 : array, shape (l, n + nu)
+        Fixed first layer, ``rho = W1 z_bar``.
+    data : array, shape (N, n + nu) or (batch, K, n + nu)
+        Samples of ``z_bar = [x_bar; u_bar]``; trajectories are flattened into samples.
+    m : int
+        Number of reduced parameters.
+    val_fraction : float
+        Share of samples held out for validation, in (0, 1).
+    min_train : int
+        Least number of training samples (e.g. one minibatch).
+    seed : int or None
+        Seed of the random split.
+    """
+    W1 = check_reduction_inputs(lpv, W1, m)
+    z = as_finite_array(data, "data (samples of z_bar = [x_bar; u_bar])", last_dim=W1.shape[1])
+    z = z.reshape(-1, W1.shape[1])
+    if not 0.0 < float(val_fraction) < 1.0:
+        raise ConfigError(f"val_fraction must lie in (0, 1), got {val_fraction}")
+    n = z.shape[0]
+    n_val = max(1, int(round(float(val_fraction) * n)))
+    if n - n_val < min_train:
+        raise ShapeError(f"the data set has {n} samples, {n - n_val} for training after holding out "
+                         f"{n_val} for validation: fewer than {min_train} (one minibatch); pass more "
+                         f"samples or a smaller batch_size")
+    order = np.random.default_rng(seed).permutation(n)
+    return ReductionData(z, z @ W1.T, np.sort(order[n_val:]), np.sort(order[:n_val]))
+
+
+def principal_axes(rho: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of rho and its ``m`` leading principal directions ``V`` (l, m), orthonormal columns."""
+    mean = rho.mean(axis=0)
+    _, _, vt = np.linalg.svd(rho - mean, full_matrices=False)
+    V = vt[:m].T
+    # A deterministic sign: the largest entry of each direction is positive.
+    return mean, V * np.sign(V[np.abs(V).argmax(axis=0), np.arange(m)])

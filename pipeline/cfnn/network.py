@@ -1,0 +1,104 @@
+"""The cascade feedforward network of the paper's Fig. 1: fixed first layer, encoder, linear decoder."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from lftgym.errors import ConfigError, ShapeError
+
+
+class CascadeNet(nn.Module):
+    """The CFNN of Fig. 1, eqs. (10)-(12).
+
+    ``rho = W1 w`` (eq. (10), fixed), ``c1 = (rho - shift) / scale`` (a fixed standardisation,
+    part of the encoder eta), then ``n_encoder - 1`` layers ``c_k = tanh(W_k c_{k-1} + b_k)``
+    (eq. (11)), the last of width ``m`` giving ``mu = eta(rho)``, and the linear decoder
+    ``rho_hat = W mu + b`` (eq. (12)). The output is ``[w; rho_hat]``, the input concatenated
+    with the decoder's output (the cascade connection).
+
+    Parameters
+    ----------
+    W1 : array, shape (l, n + nu)
+        The known weight of the first layer (the scheduling selection).
+    m : int
+        Number of reduced parameters, ``1 <= m < l``.
+    n_encoder : int
+        Number of encoder layers ``n_e`` counting the fixed one (the paper uses 2).
+    hidden : int
+        Width of the encoder layers between the fixed layer and ``mu`` (used when ``n_e > 2``).
+    shift, scale : array, shape (l,)
+        Fixed standardisation of rho (zero and one when omitted).
+    dtype : torch.dtype
+        Floating type of all weights.
+    """
+
+    def __init__(self, W1, m: int, *, n_encoder: int = 2, hidden: int = 32, shift=None, scale=None,
+                 dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        W1 = np.asarray(W1, dtype=float)
+        if W1.ndim != 2:
+            raise ShapeError(f"W1 must be a matrix (l, n + nu), got shape {W1.shape}")
+        l = W1.shape[0]
+        if not 1 <= int(m) < l:
+            raise ConfigError(f"m must satisfy 1 <= m < l = {l} (fewer reduced parameters than "
+                              f"scheduling parameters), got m = {m}")
+        if int(n_encoder) < 2:
+            raise ConfigError(f"n_encoder counts the fixed layer and must be >= 2, got {n_encoder}")
+        if int(hidden) < 1:
+            raise ConfigError(f"hidden must be a positive width, got {hidden}")
+        self.n_params, self.m = l, int(m)
+        self.register_buffer("W1", torch.as_tensor(W1, dtype=dtype))
+        shift = np.zeros(l) if shift is None else np.asarray(shift, dtype=float)
+        scale = np.ones(l) if scale is None else np.asarray(scale, dtype=float)
+        if shift.shape != (l,) or scale.shape != (l,) or np.any(scale <= 0):
+            raise ShapeError(f"shift and scale must have shape ({l},), scale positive")
+        self.register_buffer("shift", torch.as_tensor(shift, dtype=dtype))
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=dtype))
+        widths = [l] + [int(hidden)] * (int(n_encoder) - 2) + [self.m]
+        self.encoder = nn.ModuleList(nn.Linear(a, b, dtype=dtype) for a, b in zip(widths, widths[1:]))
+        self.decoder = nn.Linear(self.m, l, dtype=dtype)
+
+    def rho(self, w: torch.Tensor) -> torch.Tensor:
+        """First layer, eq. (10): ``rho = W1 w``."""
+        return w @ self.W1.T
+
+    def standardize(self, rho: torch.Tensor) -> torch.Tensor:
+        """The fixed standardisation ``(rho - shift) / scale`` that starts the encoder."""
+        return (rho - self.shift) / self.scale
+
+    def encode_rho(self, rho: torch.Tensor) -> torch.Tensor:
+        """``mu = eta(rho)``, eq. (11)."""
+        return self.encode_standardized(self.standardize(rho))
+
+    def encode_standardized(self, c: torch.Tensor) -> torch.Tensor:
+        """The trainable encoder layers, eq. (11), from standardised rho."""
+        for layer in self.encoder:
+            c = torch.tanh(layer(c))
+        return c
+
+    def decode(self, mu: torch.Tensor) -> torch.Tensor:
+        """``rho_hat = W mu + b``, eq. (12)."""
+        return self.decoder(mu)
+
+    def forward(self, w: torch.Tensor) -> torch.Tensor:
+        """The network's output ``[w; rho_hat]`` for a batch ``w`` of shape (N, n + nu)."""
+        return torch.cat([w, self.decode(self.encode_rho(self.rho(w)))], dim=-1)
+
+    def weights(self) -> list[nn.Parameter]:
+        """The trainable weight matrices (the regularised parameters of eq. (13))."""
+        return [layer.weight for layer in [*self.encoder, self.decoder]]
+
+    def biases(self) -> list[nn.Parameter]:
+        """The trainable biases (not regularised)."""
+        return [layer.bias for layer in [*self.encoder, self.decoder]]
+
+    def weight_norm2(self) -> torch.Tensor:
+        """Sum of the squared Frobenius norms of the trainable weights (biases excluded), eq. (13)."""
+        return sum((w ** 2).sum() for w in self.weights())
+
+    def numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Encoder weights and biases as numpy arrays, in order."""
+        return [(layer.weight.detach().numpy().copy(), layer.bias.detach().numpy().copy())
+                for layer in self.encoder]

@@ -1,0 +1,64 @@
+"""The linear baseline: PCA of rho as encoder, with the CFNN's linear decoder form."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from lftgym.polylpv import PolyLPV
+from pipeline.cfnn.data import prepare_data, principal_axes
+from pipeline.cfnn.reduced import Encoder, ReducedSystem, build_reduced
+from pipeline.cfnn.torch_lpv import TorchPolyLPV
+
+
+class PCAReduction:
+    """Scheduling-parameter reduction by principal component analysis of rho.
+
+    Encoder ``mu = V^T (rho - mean)``, decoder ``rho_hat = V mu + mean`` (the decoder form of
+    eq. (12)), with ``V`` the ``m`` leading principal directions of the training rho. This is the
+    classic linear reduction; its loss is the data term of eq. (13), on the same split as the CFNN
+    with the same ``val_fraction`` and ``seed``.
+
+    Parameters
+    ----------
+    m : int
+        Number of reduced parameters, ``1 <= m < l``.
+    val_fraction : float
+        Share of samples held out for validation.
+    seed : int or None
+        Seed of the train/validation split.
+
+    Attributes
+    ----------
+    mean_, V_ : array
+        Mean of rho (l,) and principal directions (l, m).
+    train_loss_, val_loss_ : float
+        Data loss of eq. (13) on the training and validation samples.
+    encoder_ : Encoder
+    seconds_ : float
+    """
+
+    def __init__(self, *, m: int, val_fraction: float = 0.2, seed: int | None = 0) -> None:
+        self.m, self.val_fraction, self.seed = m, val_fraction, seed
+
+    def fit(self, lpv: PolyLPV, W1, data) -> PCAReduction:
+        """Fit the principal directions on the training samples and evaluate both losses."""
+        start = time.perf_counter()
+        d = prepare_data(lpv, W1, data, m=self.m, val_fraction=self.val_fraction, min_train=self.m + 1,
+                         seed=self.seed)
+        self.mean_, self.V_ = principal_axes(d.rho[d.train], self.m)
+        self.lpv_ = lpv
+        self.encoder_ = Encoder(W1, [(self.V_.T, np.zeros(self.m))], shift=self.mean_,
+                                scale=np.ones(lpv.n_params), activation="linear", nx=lpv.nx)
+        torch_lpv = TorchPolyLPV(lpv)
+        rho_hat = self.encoder_.from_rho(d.rho) @ self.V_.T + self.mean_
+        self.train_loss_ = torch_lpv.mean_data_loss(d.rho[d.train], rho_hat[d.train], d.z[d.train])
+        self.val_loss_ = torch_lpv.mean_data_loss(d.rho[d.val], rho_hat[d.val], d.z[d.val])
+        self.seconds_ = time.perf_counter() - start
+        return self
+
+    def reduce(self, *, trajectories=None, realize: bool = False) -> ReducedSystem:
+        """The reduced system ``M(V mu + mean)``; see :func:`~pipeline.cfnn.reduced.build_reduced`."""
+        return build_reduced(self.lpv_, self.encoder_, self.V_, self.mean_, trajectories=trajectories,
+                             realize=realize)

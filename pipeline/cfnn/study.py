@@ -1,0 +1,164 @@
+"""The parameter-reduction study (the paper's Section VI-2, Table I): CFNN and PCA for m = 1 .. l-1.
+
+For the UAS EOM: PNLSS model (eq. (6)) and its LPV form with ``v`` factored out first (so
+``rho = [p, q, r, phi, theta, psi]``), training data from closed-loop flights of the case study
+(``z_bar = [x_bar; u_bar]`` samples; flights that diverge or leave the default envelope are
+dropped), then for each m the CFNN (eq. (13)), the PCA baseline on the same split, and the Delta
+size of the reduced LFT.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from lftgym.errors import ConfigError
+from lftgym.polylpv import PolyLPV
+from pipeline.cfnn.pca import PCAReduction
+from pipeline.cfnn.training import CFNN
+
+
+@dataclass(frozen=True)
+class Case:
+    """An LPV system with its fixed layer W1 and the z_bar trajectories to train on."""
+
+    name: str
+    lpv: PolyLPV
+    W1: np.ndarray
+    trajectories: np.ndarray
+    full_delta_size: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class StudyRow:
+    """One row of the study (the JSON keys)."""
+
+    m: int
+    train_loss: float
+    val_loss: float
+    pca_val_loss: float
+    delta_size: int | None
+    seconds: float
+    pca_train_loss: float
+    pca_delta_size: int | None
+    epochs: int
+    best_epoch: int
+    mu_bounds: list
+    dmu_bound: list
+
+
+def uas_flights(*, n_flights: int, duration: float, seed: int = 0) -> tuple[np.ndarray, dict]:
+    """Closed-loop flights of the UAS for the CFNN's data set, as z_bar trajectories.
+
+    Half the flights in light, half in moderate turbulence; each with a random horizontal steady
+    wind up to 3 m/s, a flight-path-angle history with control points in [-10, 10] deg (ending
+    level) and a heading history that random-walks by up to 45 deg per control point within
+    [-90, 90] deg. Flights that diverge or leave the default envelope are dropped.
+
+    Returns
+    -------
+    z : array, shape (kept, steps, 18)
+        ``[x_bar; u_bar]`` histories.
+    info : dict
+        ``flights``, ``kept``, ``seconds``.
+    """
+    from lftgym.systems.uas.closed_loop import ClosedLoop
+    from lftgym.systems.uas.envelope import default_envelope, flight_variables
+
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    deg, n_points = np.pi / 180.0, 6
+    envelope = default_envelope()
+    kept = []
+    for k, turbulence in enumerate(("light", "moderate")):
+        n = n_flights // 2 + (k == 0) * (n_flights % 2)
+        if n == 0:
+            continue
+        fpa = np.concatenate([np.zeros((n, 1)), rng.uniform(-10, 10, (n, n_points - 2)),
+                              np.zeros((n, 1))], axis=1) * deg
+        steps = rng.uniform(-45, 45, (n, n_points - 1))
+        heading = np.zeros((n, n_points))
+        for j in range(1, n_points):
+            heading[:, j] = np.clip(heading[:, j - 1] + steps[:, j - 1], -90, 90)
+        direction, speed = rng.uniform(0, 2 * np.pi, n), 3.0 * np.sqrt(rng.uniform(0, 1, n))
+        wind = np.stack([speed * np.cos(direction), speed * np.sin(direction), np.zeros(n)], axis=1)
+        loop = ClosedLoop(turbulence=turbulence)
+        flight = loop.simulate(steady_wind=wind, fpa_points=fpa, heading_points=heading * deg,
+                               duration=duration, seed=int(rng.integers(2**31)))
+        inside = envelope.contains(flight_variables(loop, flight.x_bar, flight.u_bar)).all(axis=1)
+        ok = inside & ~flight.diverged
+        kept.append(np.concatenate([flight.x_bar, flight.u_bar], axis=-1)[ok])
+    z = np.concatenate(kept, axis=0)
+    return z, {"flights": int(n_flights), "kept": int(z.shape[0]), "seconds": time.perf_counter() - start}
+
+
+def uas_case(*, n_flights: int, duration: float, pnlss_samples: int = 2000, seed: int = 0) -> Case:
+    """The UAS EOM case: PNLSS (degree 3), LPV with v first, flights for the data set."""
+    from lftgym.systems.uas import eom, trim
+    from lftgym.systems.uas.envelope import default_envelope
+    from pipeline.lft import realize
+    from pipeline.lpv import LPVFactorization
+    from pipeline.pnlss import PNLSS
+
+    start = time.perf_counter()
+    condition = trim(25.0)
+    pnlss = PNLSS(dt=0.02, degree=3, n_samples=pnlss_samples, seed=seed).fit(
+        eom(), default_envelope(), condition.x, condition.u)
+    factor = LPVFactorization(order=["u", "v", "w"]).fit(pnlss.model_)
+    z, _ = uas_flights(n_flights=n_flights, duration=duration, seed=seed)
+    return Case("uas-eom", factor.lpv_, factor.scheduling_matrix_, z, realize(factor.lpv_).size,
+                time.perf_counter() - start)
+
+
+def run_study(case: Case, *, ms: Sequence[int] | None = None, realize: bool = True,
+              log: Callable[[str], None] | None = None, **cfnn_options) -> list[StudyRow]:
+    """CFNN and PCA for each m (default 1 .. l-1, largest first), with reduced LFT sizes.
+
+    ``cfnn_options`` go to :class:`~pipeline.cfnn.training.CFNN` (``m`` excepted); the PCA uses
+    the same ``val_fraction`` and ``seed``, hence the same split. ``log`` receives a line per m.
+    """
+    l = case.lpv.n_params
+    ms = list(range(l - 1, 0, -1)) if ms is None else [int(m) for m in ms]
+    if "m" in cfnn_options:
+        raise ConfigError("pass the reduced sizes as ms=[...], not m")
+    split = {k: cfnn_options[k] for k in ("val_fraction", "seed") if k in cfnn_options}
+    rows = []
+    for m in ms:
+        cfnn = CFNN(m=m, **cfnn_options).fit(case.lpv, case.W1, case.trajectories)
+        pca = PCAReduction(m=m, **split).fit(case.lpv, case.W1, case.trajectories)
+        reduced = cfnn.reduce(trajectories=case.trajectories, realize=realize)
+        pca_size = pca.reduce(realize=True).delta_size if realize else None
+        rows.append(StudyRow(m=m, train_loss=cfnn.train_loss_, val_loss=cfnn.val_loss_,
+                             pca_val_loss=pca.val_loss_, delta_size=reduced.delta_size,
+                             seconds=cfnn.seconds_, pca_train_loss=pca.train_loss_,
+                             pca_delta_size=pca_size, epochs=len(cfnn.history_) - 1,
+                             best_epoch=cfnn.best_epoch_, mu_bounds=reduced.mu_bounds.tolist(),
+                             dmu_bound=reduced.dmu_bound.tolist()))
+        if log is not None:
+            log(f"m = {m}: V_L {cfnn.val_loss_:.4e} (PCA {pca.val_loss_:.4e}), Delta "
+                f"{reduced.delta_size}, {len(cfnn.history_) - 1} epochs in {cfnn.seconds_:.1f} s")
+    return rows
+
+
+def format_table(case: Case, rows: Sequence[StudyRow]) -> str:
+    """The study as a text table (losses are the data term of eq. (13))."""
+    n = case.trajectories.shape[0] * case.trajectories.shape[1]
+    lines = [f"{case.name}: l = {case.lpv.n_params} parameters {list(case.lpv.param_names)}, "
+             f"full Delta size {case.full_delta_size}, {n} samples "
+             f"({case.trajectories.shape[0]} trajectories); setup {case.seconds:.1f} s",
+             f"{'m':>3} {'T_L':>11} {'V_L':>11} {'PCA V_L':>11} {'V_L/PCA':>8} {'Delta':>6} "
+             f"{'PCA Delta':>9} {'epochs':>6} {'time s':>7}"]
+    for r in rows:
+        lines.append(f"{r.m:>3} {r.train_loss:>11.4e} {r.val_loss:>11.4e} {r.pca_val_loss:>11.4e} "
+                     f"{r.val_loss / r.pca_val_loss:>8.3f} {r.delta_size!s:>6} {r.pca_delta_size!s:>9} "
+                     f"{r.epochs:>6} {r.seconds:>7.1f}")
+    return "\n".join(lines)
+
+
+def rows_as_dicts(rows: Sequence[StudyRow]) -> list[dict]:
+    """The rows as JSON-ready dictionaries."""
+    return [asdict(r) for r in rows]

@@ -1,0 +1,223 @@
+"""Training the CFNN on eq. (13): Adam, minibatches, early stopping; seeded and deterministic on CPU."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import time
+
+import numpy as np
+import torch
+
+from lftgym.errors import ConfigError
+from lftgym.polylpv import PolyLPV
+from pipeline.cfnn.data import ReductionData, prepare_data, principal_axes
+from pipeline.cfnn.network import CascadeNet
+from pipeline.cfnn.reduced import Encoder, ReducedSystem, build_reduced
+from pipeline.cfnn.torch_lpv import TorchPolyLPV
+
+
+@contextlib.contextmanager
+def _deterministic_torch(n_threads: int):
+    """Deterministic kernels and a fixed thread count for the block; the previous settings after."""
+    threads, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(n_threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(det)
+        torch.set_num_threads(threads)
+
+
+def regularised_adam(net: CascadeNet, *, lr: float, sigma_bar: float) -> torch.optim.Adam:
+    """Adam on the data loss whose steps minimise eq. (13) with its regulariser.
+
+    The regulariser ``sigma_bar * sum_k ||W_k||_F^2`` enters through its gradient
+    ``2 sigma_bar W_k``, which is Adam's (coupled, L2) weight decay ``2 sigma_bar`` on the weights
+    and none on the biases; so each step needs only the data loss's graph.
+    """
+    return torch.optim.Adam([{"params": net.weights(), "weight_decay": 2.0 * sigma_bar},
+                             {"params": net.biases(), "weight_decay": 0.0}], lr=lr, fused=True)
+
+
+class CFNN:
+    """Scheduling-parameter reduction with the cascade feedforward network (Section IV, Fig. 1).
+
+    Trains ``mu = eta(rho)`` and ``rho_hat = W mu + b`` by minimising eq. (13):
+    ``mean_i ||(M(rho_i) - M(rho_hat_i)) w_i||^2 + sigma_bar * sum_k ||W_k||_F^2``, with Adam on
+    minibatches, the learning rate halved when the validation loss stalls for ``patience // 4``
+    epochs, and early stopping on the validation loss (the best epoch's weights are kept, the
+    initial network counting as epoch 0).
+
+    Parameters
+    ----------
+    m : int
+        Number of reduced parameters, ``1 <= m < l``.
+    n_encoder : int
+        Encoder layers ``n_e`` counting the fixed first layer (the paper: 2, so ``mu = tanh(W2 rho + b2)``).
+    hidden : int
+        Width of the extra encoder layers when ``n_encoder > 2``.
+    sigma_bar : float
+        Regularisation strength of eq. (13) (the paper: 1e-6).
+    batch_size : int
+        Minibatch size (the paper: 128).
+    lr : float
+        Adam learning rate.
+    max_epochs, patience : int
+        Epoch budget, and epochs without a better validation loss before stopping.
+    val_fraction : float
+        Share of samples held out for validation.
+    init : {'pca', 'random'}
+        ``'pca'`` (``n_encoder = 2`` only) starts from the PCA reduction, scaled into tanh's
+        near-linear range, so training starts at about PCA's loss; ``'random'`` uses torch's
+        default initialisation.
+    max_seconds : float or None
+        Wall-clock budget; training stops after the epoch that exceeds it.
+    n_threads : int
+        torch threads during the fit.
+    seed : int or None
+        Seed of the split, the initialisation and the minibatch order.
+
+    Attributes
+    ----------
+    network_ : CascadeNet
+        The trained network (best validation epoch).
+    encoder_ : Encoder
+        The encoder as a numpy function of z_bar.
+    W_, b_ : array
+        Decoder weight (l, m) and bias (l,).
+    train_loss_, val_loss_ : float
+        Data loss of eq. (13) (without the regularisation) on all training / validation samples.
+    objective_ : float
+        ``train_loss_`` plus the regularisation: the value of eq. (13).
+    history_ : list of dict
+        Per epoch: ``epoch``, ``train_loss`` (mean minibatch data loss; at epoch 0, the
+        initial network's loss on all training samples), ``val_loss``.
+    best_epoch_, seconds_ : int, float
+
+    References
+    ----------
+    Eqs. (10)-(13) and Fig. 1 of the paper.
+    """
+
+    def __init__(self, *, m: int, n_encoder: int = 2, hidden: int = 32, sigma_bar: float = 1e-6,
+                 batch_size: int = 128, lr: float = 1e-3, max_epochs: int = 200, patience: int = 20,
+                 val_fraction: float = 0.2, init: str = "pca", max_seconds: float | None = None,
+                 n_threads: int = 1, seed: int | None = 0) -> None:
+        self.m, self.n_encoder, self.hidden = m, n_encoder, hidden
+        self.sigma_bar, self.batch_size, self.lr = sigma_bar, batch_size, lr
+        self.max_epochs, self.patience, self.val_fraction = max_epochs, patience, val_fraction
+        self.init, self.max_seconds, self.n_threads, self.seed = init, max_seconds, n_threads, seed
+
+    def _check_settings(self) -> None:
+        if self.init not in ("pca", "random"):
+            raise ConfigError(f"init must be 'pca' or 'random', got {self.init!r}")
+        if self.init == "pca" and self.n_encoder != 2:
+            raise ConfigError("init='pca' needs n_encoder = 2 (one tanh layer); use init='random'")
+        for name in ("batch_size", "max_epochs", "patience", "n_threads"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if not self.sigma_bar >= 0 or not self.lr > 0:
+            raise ConfigError(f"need sigma_bar >= 0 and lr > 0, got {self.sigma_bar}, {self.lr}")
+
+    def _build(self, d: ReductionData, W1: np.ndarray) -> CascadeNet:
+        rho = d.rho[d.train]
+        shift, scale = rho.mean(axis=0), rho.std(axis=0)
+        scale = np.where(scale > 0, scale, 1.0)
+        net = CascadeNet(W1, self.m, n_encoder=self.n_encoder, hidden=self.hidden, shift=shift,
+                         scale=scale)
+        if self.init == "pca":
+            mean, V = principal_axes(rho, self.m)
+            # mu starts at PCA's coordinates divided by ten times their largest magnitude, where
+            # tanh is linear to 0.3 %: the initial loss is PCA's loss.
+            gain = 10.0 * np.abs((rho - mean) @ V).max(axis=0)
+            gain = np.where(gain > 0, gain, 1.0)
+            with torch.no_grad():
+                net.encoder[0].weight.copy_(torch.as_tensor((V * scale[:, None]).T / gain[:, None]))
+                net.encoder[0].bias.copy_(torch.as_tensor(V.T @ (shift - mean) / gain))
+                net.decoder.weight.copy_(torch.as_tensor(V * gain))
+                net.decoder.bias.copy_(torch.as_tensor(mean))
+        return net
+
+    def fit(self, lpv: PolyLPV, W1, data) -> CFNN:
+        """Train on samples of z_bar (eq. (13)).
+
+        Parameters
+        ----------
+        lpv : PolyLPV
+            The l-parameter LPV system whose matrix ``M`` enters the loss.
+        W1 : array, shape (l, n + nu)
+            Fixed first layer, ``rho = W1 z_bar`` (eq. (10)).
+        data : array, shape (N, n + nu) or (batch, K, n + nu)
+            Samples of ``z_bar = [x_bar; u_bar]`` (e.g. closed-loop trajectories).
+        """
+        self._check_settings()
+        start = time.perf_counter()
+        d = prepare_data(lpv, W1, data, m=self.m, val_fraction=self.val_fraction,
+                         min_train=int(self.batch_size), seed=self.seed)
+        W1 = np.asarray(W1, dtype=float)
+        torch_lpv = TorchPolyLPV(lpv)
+        with _deterministic_torch(int(self.n_threads)):
+            gen = torch.Generator().manual_seed(0 if self.seed is None else int(self.seed))
+            torch.manual_seed(int(torch.randint(2**62, (1,), generator=gen)))   # nn.Linear init
+            net = self._build(d, W1)
+            rho_t, z_t = torch.as_tensor(d.rho[d.train]), torch.as_tensor(d.z[d.train])
+            # Everything a minibatch needs that the weights do not change, in one table, so that
+            # one index operation draws a batch: standardised rho, monomials of rho, and w.
+            l, n_mono = rho_t.shape[1], torch_lpv.n_loss_terms
+            table = torch.cat([net.standardize(rho_t), torch_lpv.loss_monomials(rho_t), z_t], dim=1)
+            rho_v, z_v = torch.as_tensor(d.rho[d.val]), torch.as_tensor(d.z[d.val])
+            opt = regularised_adam(net, lr=float(self.lr), sigma_bar=float(self.sigma_bar))
+            plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
+                opt, factor=0.5, patience=max(1, int(self.patience) // 4))
+            best = self._loss(net, torch_lpv, rho_v, z_v)
+            history = [{"epoch": 0, "train_loss": self._loss(net, torch_lpv, rho_t, z_t), "val_loss": best}]
+            best_state, best_epoch, stall = copy.deepcopy(net.state_dict()), 0, 0
+            n, bs = rho_t.shape[0], int(self.batch_size)
+            for epoch in range(1, int(self.max_epochs) + 1):
+                order = torch.randperm(n, generator=gen)
+                total = 0.0
+                for i in range(0, n - bs + 1, bs):            # the last partial batch is left out
+                    batch = table[order[i:i + bs]]
+                    rho_hat = net.decode(net.encode_standardized(batch[:, :l]))
+                    data_loss = torch_lpv.data_loss(rho_hat, batch[:, l + n_mono:],
+                                                    batch[:, l:l + n_mono])
+                    opt.zero_grad(set_to_none=True)
+                    data_loss.backward()
+                    opt.step()
+                    total += float(data_loss.detach()) * bs
+                val = self._loss(net, torch_lpv, rho_v, z_v)
+                history.append({"epoch": epoch, "train_loss": total / (n - n % bs), "val_loss": val})
+                plateau.step(val)
+                if val < best:
+                    best, best_state, best_epoch, stall = val, copy.deepcopy(net.state_dict()), epoch, 0
+                else:
+                    stall += 1
+                over_time = self.max_seconds is not None and time.perf_counter() - start > self.max_seconds
+                if stall >= int(self.patience) or over_time:
+                    break
+            net.load_state_dict(best_state)
+            self.train_loss_ = self._loss(net, torch_lpv, rho_t, z_t)
+            self.val_loss_ = best
+            with torch.no_grad():
+                self.objective_ = self.train_loss_ + self.sigma_bar * float(net.weight_norm2())
+        self.network_, self.lpv_, self.history_, self.best_epoch_ = net, lpv, history, best_epoch
+        self.encoder_ = Encoder(W1, net.numpy_layers(), shift=net.shift.numpy(), scale=net.scale.numpy(),
+                                nx=lpv.nx)
+        self.W_ = net.decoder.weight.detach().numpy().copy()
+        self.b_ = net.decoder.bias.detach().numpy().copy()
+        self.seconds_ = time.perf_counter() - start
+        return self
+
+    @staticmethod
+    def _loss(net: CascadeNet, torch_lpv: TorchPolyLPV, rho: torch.Tensor, z: torch.Tensor) -> float:
+        with torch.no_grad():
+            return torch_lpv.mean_data_loss(rho, net.decode(net.encode_rho(rho)), z)
+
+    def reduce(self, *, trajectories=None, realize: bool = False) -> ReducedSystem:
+        """The reduced system ``M(W mu + b)``; see :func:`~pipeline.cfnn.reduced.build_reduced`."""
+        if not hasattr(self, "network_"):
+            raise ConfigError("this CFNN is not fitted yet: call fit(lpv, W1, data) first")
+        return build_reduced(self.lpv_, self.encoder_, self.W_, self.b_, trajectories=trajectories,
+                             realize=realize)

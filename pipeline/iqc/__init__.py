@@ -1,0 +1,15 @@
+"""IQC robustness analysis of uncertain discrete-time LFTs (the paper's Sections V-B and VI-4).
+
+``analyze(lft, uncertainties, performance, solver)`` returns an :class:`IQCResult` whose ``gamma``
+is a verified upper bound on the robust l2 gain (or None / inf with a status saying why not).
+Descriptions: :class:`SLTV` (D-G or rate-bounded), :class:`NormBounded` (nonlinear or LTI), the
+signal IQC :class:`BandedWhite` (passed as ``signals=[...]``), performance :class:`L2Gain`.
+"""
+
+from __future__ import annotations
+
+from pipeline.iqc.analysis import IQCResult, analyze
+from pipeline.iqc.hinf import hinf_norm
+from pipeline.iqc.uncertainty import SLTV, BandedWhite, L2Gain, NormBounded
+
+__all__ = ["BandedWhite", "IQCResult", "L2Gain", "NormBounded", "SLTV", "analyze", "hinf_norm"]

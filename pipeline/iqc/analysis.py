@@ -1,0 +1,320 @@
+"""``analyze``: an upper bound on the robust l2 gain of an uncertain discrete-time LFT.
+
+What a verified gamma means (the paper's Section V-B, robust ``D``-to-``l2`` gain): the LFT is
+re-centred at the middle of every SLTV range, so the nominal ``G`` is the member ``rho = c``
+(constant) of the uncertainty set, and each uncertainty set is star-shaped (``tau Delta`` is
+admissible for ``tau in [0, 1]``). If the nominal is stable, every multiplier satisfies its
+constraint and the LMI of :mod:`pipeline.iqc.kyp` holds strictly (equivalently, by the KYP
+lemma, the frequency-domain inequality holds on the whole unit circle), the IQC theorem
+(Megretski and Rantzer 1997, with the signal IQC restricting the disturbances) gives robust
+stability and ``||y|| <= gamma ||d||`` for all admissible uncertainties and disturbances. The
+storage matrix may therefore be indefinite. Nothing is reported as verified unless the assembled
+inequality was evaluated at the returned point (multipliers made exactly feasible first) and all
+its eigenvalues are negative (KYP route) or the symplectic-pencil test passed (frequency route).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+
+from lftgym.errors import ConfigError, ShapeError
+from lftgym.lft import LFT
+from pipeline.iqc import frequency as fd
+from pipeline.iqc.kyp import Augmented, PlantSignals, kyp_problem, lmi, max_eig, quadratic_form
+from pipeline.iqc.multipliers import (BandedWhiteMultiplier, NormBoundedMultiplier,
+                                      SLTVMultiplier)
+from pipeline.iqc.uncertainty import SLTV, BandedWhite, L2Gain, NormBounded
+
+_SOLVER_DEFAULTS = {"SCS": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iters": 20000}}
+_BACKOFF = (0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3)
+
+
+@dataclass
+class IQCResult:
+    """Outcome of :func:`analyze`.
+
+    Attributes
+    ----------
+    gamma : float or None
+        The verified upper bound on the robust l2 gain; ``inf`` for an unstable nominal; None
+        when nothing was verified (infeasible, solver failure, certificate check failed).
+    verified : bool
+        True only when the certificate was checked numerically (see the module docstring).
+    status : str
+        ``"verified"``, ``"unstable nominal"``, ``"infeasible"``, ``"unverified"`` or ``"solver error"``.
+    solver_status : str
+        cvxpy's status of the last solve.
+    gamma_solver : float or None
+        ``sqrt(gamma^2)`` as returned by the solver, before verification.
+    max_eig : float or None
+        Largest eigenvalue of the LMI at the verified point (KYP route), or of
+        ``Lambda(0)`` (frequency route).
+    """
+
+    gamma: float | None
+    verified: bool
+    status: str
+    solver: str
+    method: str
+    solver_status: str = ""
+    gamma_solver: float | None = None
+    max_eig: float | None = None
+    assembly_time: float = 0.0
+    solve_time: float = 0.0
+    verify_time: float = 0.0
+    lmi_dim: int = 0
+    n_variables: int = 0
+    n_frequencies: int = 0
+    multipliers: dict = field(default_factory=dict)
+    message: str = ""
+
+
+def _check_solver(solver: str) -> str:
+    name = str(solver).upper()
+    if name not in cp.installed_solvers():
+        raise ConfigError(f"unknown or uninstalled solver {solver!r}; installed: {cp.installed_solvers()}")
+    return name
+
+
+def recentre(lft: LFT, centers: np.ndarray) -> dict[str, np.ndarray]:
+    """Partition of G after ``vartheta = C varphi + vartheta_t``, ``C = diag(centers)``.
+
+    ``varphi = S (G_wx x + G_ww vartheta_t + G_wu u)`` with ``S = (I - G_ww C)^{-1}``; the x and y
+    rows gain ``G_rw C S G_w*``.
+    """
+    part = lft.partition()
+    nw = lft.size
+    S = np.linalg.solve(np.eye(nw) - part["ww"] * centers[None, :], np.eye(nw)) if nw else np.eye(0)
+    if nw and not np.all(np.isfinite(S)):
+        raise ShapeError("the LFT is not well posed at the centre of the SLTV bounds")
+    out = {}
+    for c in "xwu":
+        gw = part["w" + c]
+        phi = S @ gw
+        out["w" + c] = phi
+        for r in "xy":
+            out[r + c] = part[r + c] + (part[r + "w"] * centers[None, :]) @ phi
+    return out
+
+
+def _multipliers(lft: LFT, uncertainties: Mapping, inputs: list[int], signals: Sequence):
+    unknown = sorted(set(uncertainties) - set(lft.block_names))
+    if unknown:
+        raise ConfigError(f"descriptions given for block(s) {unknown} that the LFT does not have; "
+                          f"its blocks are {list(lft.block_names)}")
+    missing = [b for b in lft.block_names if b not in uncertainties]
+    if missing:
+        raise ConfigError(f"no description for block(s) {missing}; give each Delta block an SLTV "
+                          f"or NormBounded description")
+    mults, centers, keep, start = [], np.zeros(lft.size), [], 0
+    for name, r in lft.block_sizes.items():
+        desc = uncertainties[name]
+        chans = np.arange(start, start + r)
+        if isinstance(desc, SLTV):
+            centers[chans] = desc.center
+            mults.append(SLTVMultiplier(name, desc, chans, chans))
+            keep.extend(chans)
+        elif isinstance(desc, NormBounded):
+            rows, cols = desc.shape or (r, r)
+            if rows > r or cols > r:
+                raise ConfigError(f"block {name!r} has size {r} but NormBounded shape is {desc.shape}; "
+                                  f"rows and cols must be at most the block size")
+            mults.append(NormBoundedMultiplier(name, desc, chans[:cols], chans[:rows]))
+            keep.extend(chans[:rows])
+        else:
+            raise ConfigError(f"block {name!r}: description must be SLTV or NormBounded, got {type(desc).__name__}")
+        start += r
+    used: set[int] = set()
+    for k, sdesc in enumerate(signals):
+        if not isinstance(sdesc, BandedWhite):
+            raise ConfigError(f"signals[{k}] must be a BandedWhite description, got {type(sdesc).__name__}")
+        bad = [c for c in sdesc.channels if c not in inputs]
+        if bad:
+            raise ConfigError(f"BandedWhite channel(s) {bad} are not performance inputs {inputs}")
+        if used & set(sdesc.channels):
+            raise ConfigError(f"input channel(s) {sorted(used & set(sdesc.channels))} have two signal IQCs")
+        used |= set(sdesc.channels)
+        mults.append(BandedWhiteMultiplier(f"signal{k}", sdesc, np.asarray(sdesc.channels)))
+    n_q = 0
+    for m in mults:
+        m.q_slice = slice(n_q, n_q + m.n_q)
+        n_q += m.n_q
+    return mults, centers, np.asarray(keep, dtype=int), n_q
+
+
+def _numeric(mults, aug):
+    terms, problems = [], []
+    for m in mults:
+        terms += m.numeric_terms(aug, aug.sig)
+        if isinstance(m, NormBoundedMultiplier):
+            problems += m.check()
+        if isinstance(m, BandedWhiteMultiplier) and np.any(m.weights @ m._x() < -1e-12):
+            problems.append(f"{m.name}: band integral of the multiplier is negative")
+    return terms, problems
+
+
+def _solve(problem: cp.Problem, solver: str, options: dict | None, verbose: bool) -> tuple[str, float, str]:
+    opts = dict(_SOLVER_DEFAULTS.get(solver, {}))
+    opts.update(options or {})
+    t0 = time.perf_counter()
+    try:
+        problem.solve(solver=solver, verbose=verbose, **opts)
+    except cp.error.SolverError as exc:
+        return "solver_error", time.perf_counter() - t0, str(exc)
+    stats = problem.solver_stats
+    return str(problem.status), (stats.solve_time if stats and stats.solve_time else
+                                 time.perf_counter() - t0), ""
+
+
+def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performance: L2Gain | None = None,
+            solver: str = "CLARABEL", *, signals: Sequence[BandedWhite] = (), method: str = "kyp",
+            eps: float = 1e-6, solver_options: dict | None = None, grid: int = 24, max_rounds: int = 8,
+            verbose: bool = False) -> IQCResult:
+    """Upper bound gamma on the robust l2 gain of ``lft`` (an SDP in cvxpy, certificate checked).
+
+    Parameters
+    ----------
+    lft : lftgym.LFT
+        Discrete-time LFT, ``G: [x; vartheta; u] -> [x(k+1); varphi; y]`` (the paper's eq. (2)).
+    uncertainties : mapping of block name to SLTV or NormBounded
+        One description per Delta block of the LFT.
+    performance : L2Gain, optional
+        Inputs and outputs of the gain (default: all inputs to all outputs).
+    solver : str
+        Any installed cvxpy SDP solver (``"CLARABEL"``, ``"SCS"``, ...).
+    signals : sequence of BandedWhite
+        Signal IQCs on performance input channels (the robust D-to-l2 gain of the paper).
+    method : {"kyp", "frequency"}
+        ``"kyp"``: the KYP LMI with storage matrix P. ``"frequency"``: multipliers optimised on a
+        frequency grid (``grid`` points, refined up to ``max_rounds`` times), then verified on the
+        whole unit circle by the symplectic-pencil test (:mod:`pipeline.iqc.frequency`).
+    eps : float
+        Margin: the LMI is imposed as ``L + eps I <= 0``.
+    solver_options : dict, optional
+        Passed to ``cvxpy.Problem.solve``.
+
+    Returns
+    -------
+    IQCResult
+    """
+    t0 = time.perf_counter()
+    solver = _check_solver(solver)
+    if method not in ("kyp", "frequency"):
+        raise ConfigError(f"method must be 'kyp' or 'frequency', got {method!r}")
+    if lft.dt is None:
+        raise ConfigError("analyze needs a discrete-time LFT (dt set); discretise it first")
+    if not isinstance(uncertainties, Mapping):
+        raise ConfigError("uncertainties must map block names to SLTV / NormBounded descriptions")
+    inputs, outputs = (performance or L2Gain()).resolve(lft.nu, lft.ny)
+    mults, centers, keep, n_q = _multipliers(lft, uncertainties, inputs, signals)
+    sig = PlantSignals(recentre(lft, centers), keep, n_q, inputs, outputs)
+    base = dict(solver=solver, method=method)
+    if sig.nx and np.max(np.abs(np.linalg.eigvals(sig.A))) >= 1.0:
+        return IQCResult(gamma=math.inf, verified=False, status="unstable nominal", **base,
+                         message="the LFT at the centre of the parameter bounds is not Schur stable")
+    aug = Augmented(sig)
+    for m in mults:
+        m.register(aug, sig)
+    aug.finalize()
+    terms = [t for m in mults for t in m.terms(aug, sig)]
+    cons = [c for m in mults for c in m.constraints()]
+    if method == "kyp":
+        return _run_kyp(aug, mults, terms, cons, solver, solver_options, eps, verbose, t0, base)
+    return _run_frequency(aug, mults, terms, cons, solver, solver_options, eps, grid, max_rounds,
+                          verbose, t0, base)
+
+
+def _finish(problem, aug, status, msg, t_build, t_solve, base, **extra) -> IQCResult:
+    nvar = sum(v.size for v in problem.variables())
+    return IQCResult(gamma=None, verified=False, status=status, solver_status=status if not msg else msg,
+                     assembly_time=t_build, solve_time=t_solve, lmi_dim=aug.dim, n_variables=nvar,
+                     **base, **extra)
+
+
+def _outcome(status: str) -> str:
+    return "infeasible" if status in ("infeasible", "infeasible_inaccurate") else "solver error"
+
+
+def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -> IQCResult:
+    P, g, lmi_con = kyp_problem(aug, terms, eps)
+    problem = cp.Problem(cp.Minimize(g), [lmi_con, *cons])
+    t_build = time.perf_counter() - t0
+    status, t_solve, msg = _solve(problem, solver, options, verbose)
+    t_build += getattr(problem, "compilation_time", 0.0) or 0.0
+    if g.value is None:
+        return _finish(problem, aug, _outcome(status), msg, t_build, t_solve, base)
+    t1 = time.perf_counter()
+    gamma2 = float(g.value)
+    num_terms, problems = _numeric(mults, aug)
+    Pv = P.value if aug.nX else P
+    Fy, Fd = aug.perf()
+    verified_g, lam = None, None
+    for t in _BACKOFF if not problems else ():
+        g_try = gamma2 * (1 + t) + t
+        lam = max_eig(lmi(aug, Pv, quadratic_form(num_terms, Fy, Fd, g_try, 0.0)))
+        if lam < 0:
+            verified_g = g_try
+            break
+    res = _finish(problem, aug, "verified" if verified_g is not None else "unverified", "",
+                  t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam,
+                  multipliers={m.name: m.found() for m in mults})
+    res.solver_status, res.verify_time = status, time.perf_counter() - t1
+    if verified_g is not None:
+        res.gamma, res.verified = math.sqrt(verified_g), True
+    else:
+        res.message = "; ".join(problems) or f"LMI at the returned point has eigenvalue {lam:.3e} >= 0"
+    return res
+
+
+def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_rounds, verbose, t0,
+                   base) -> IQCResult:
+    omegas = fd.initial_grid(aug, grid)
+    t_build, t_solve, t_verify = time.perf_counter() - t0, 0.0, 0.0
+    crossings = np.zeros(0)
+    for _ in range(max_rounds):
+        t1 = time.perf_counter()
+        g, grid_cons = fd.grid_problem(aug, terms, omegas, eps)
+        problem = cp.Problem(cp.Minimize(g), [*grid_cons, *cons])
+        t_build += time.perf_counter() - t1
+        status, ts, msg = _solve(problem, solver, options, verbose)
+        t_solve += ts
+        t_build += getattr(problem, "compilation_time", 0.0) or 0.0
+        if g.value is None:
+            return _finish(problem, aug, _outcome(status), msg, t_build, t_solve, base,
+                           n_frequencies=len(omegas))
+        t1 = time.perf_counter()
+        gamma2 = float(g.value)
+        num_terms, problems = _numeric(mults, aug)
+        verified_g, lam0, first_crossings = None, None, np.zeros(0)
+        for t in _BACKOFF if not problems else ():
+            g_try = gamma2 * (1 + t) + t
+            ok, crossings, lam0 = fd.fdi_holds(aug, fd.numeric_Q(aug, num_terms, g_try, 0.0))
+            if ok:
+                verified_g = g_try
+                break
+            if t == 0.0:
+                first_crossings = fd.worst_frequencies(aug, fd.numeric_Q(aug, num_terms, g_try, 0.0),
+                                                       crossings)
+        t_verify += time.perf_counter() - t1
+        if verified_g is not None or problems:
+            break
+        new = first_crossings[~np.isin(np.round(first_crossings, 9), np.round(omegas, 9))]
+        if new.size == 0:
+            break
+        omegas = np.unique(np.concatenate([omegas, new]))
+    res = _finish(problem, aug, "verified" if verified_g is not None else "unverified", "",
+                  t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam0,
+                  multipliers={m.name: m.found() for m in mults}, n_frequencies=len(omegas))
+    res.solver_status, res.verify_time = status, t_verify
+    if verified_g is not None:
+        res.gamma, res.verified = math.sqrt(verified_g), True
+    else:
+        res.message = "; ".join(problems) or (f"frequency-domain inequality fails near w = "
+                                              f"{np.round(crossings, 4).tolist()}")
+    return res

@@ -1,0 +1,118 @@
+"""The frequency-domain route: multipliers optimised on a frequency grid, verified exactly.
+
+On a grid ``w_1..w_N`` the frequency-domain inequality (FDI)
+``Lambda(w) = Phi(e^{iw})^* Q Phi(e^{iw}) < 0``, ``Phi(z) = [(zI - A)^{-1} B; I]``, is a small LMI
+in the multiplier variables only (no storage matrix). A grid point says nothing about the
+frequencies in between, so the multipliers found are then checked on the whole unit circle with
+the KYP lemma's symplectic pencil (:func:`fdi_holds`): ``Lambda`` is singular at ``z = e^{iw}``
+exactly when ``z`` is a generalised eigenvalue of the pencil below, so the FDI holds for all w iff
+the pencil has no eigenvalue on the unit circle and ``Lambda < 0`` at one frequency. If it fails,
+the frequencies where ``Lambda`` becomes singular are added to the grid and the LMIs are solved
+again. By the KYP lemma (A Schur) the verified FDI is equivalent to the KYP LMI with an
+indefinite storage matrix, so the two routes are equally conservative.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg as sla
+
+from pipeline.iqc.kyp import Augmented, quadratic_form
+
+
+def responses(aug: Augmented, omegas: np.ndarray) -> np.ndarray:
+    """``Phi(e^{iw})``, shape ``(N, nX + nU, nU)``."""
+    out = np.zeros((len(omegas), aug.dim, aug.sig.nU), dtype=complex)
+    out[:, aug.nX:] = np.eye(aug.sig.nU)
+    I = np.eye(aug.nX)
+    for k, w in enumerate(omegas):
+        if aug.nX:
+            out[k, :aug.nX] = np.linalg.solve(np.exp(1j * w) * I - aug.A, aug.B)
+    return out
+
+
+def pencil_eigenvalues(aug: Augmented, Q: np.ndarray) -> np.ndarray:
+    """Finite generalised eigenvalues z of the pencil whose unit-circle roots make Lambda singular.
+
+    With ``x = (zI - A)^{-1} B u`` and ``lam = (z^{-1} I - A')^{-1} (Qxx x + Qxu u)``,
+    ``Lambda(z) u = 0`` on ``|z| = 1`` reads ``z x = A x + B u``,
+    ``lam = z (A' lam + Qxx x + Qxu u)``, ``B' lam + Qux x + Quu u = 0``: linear in z.
+    """
+    n, m = aug.nX, aug.sig.nU
+    A, B = aug.A, aug.B
+    Qxx, Qxu, Quu = Q[:n, :n], Q[:n, n:], Q[n:, n:]
+    Z = np.zeros
+    M0 = np.block([[-A, Z((n, n)), -B], [Z((n, n)), -np.eye(n), Z((n, m))], [Qxu.T, B.T, Quu]])
+    N0 = np.block([[np.eye(n), Z((n, n)), Z((n, m))], [Qxx, A.T, Qxu], [Z((m, n)), Z((m, n)), Z((m, m))]])
+    z = sla.eig(M0, -N0, right=False)
+    return z[np.isfinite(z)]
+
+
+def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, np.ndarray, float]:
+    """Whether ``Lambda(w) < 0`` for every w, the unit-circle crossing frequencies, and ``max eig Lambda(0)``.
+
+    Returns ``(holds, crossings, lam0)``: ``crossings`` are the angles in ``[0, pi]`` of pencil
+    eigenvalues within ``tol`` of the unit circle.
+    """
+    Q = 0.5 * (Q + Q.T)
+    phi0 = responses(aug, np.array([0.0]))[0]
+    lam0 = float(np.linalg.eigvalsh(phi0.conj().T @ Q @ phi0).max())
+    if aug.nX == 0:
+        return lam0 < 0, np.zeros(0), lam0
+    z = pencil_eigenvalues(aug, Q)
+    near = z[np.abs(np.abs(z) - 1.0) < tol]
+    crossings = np.unique(np.round(np.abs(np.angle(near)), 12))
+    return bool(lam0 < 0 and crossings.size == 0), crossings, lam0
+
+
+def worst_frequencies(aug: Augmented, Q: np.ndarray, crossings: np.ndarray, n: int = 16) -> np.ndarray:
+    """The frequency of largest ``max eig Lambda`` inside each interval between crossings where it is > 0.
+
+    The crossings bound the intervals where the FDI fails; each interval is sampled at ``n``
+    points and its worst point is returned, with the crossings themselves.
+    """
+    edges = np.unique(np.concatenate([[0.0, np.pi], crossings]))
+    out = [crossings]
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        ws = np.linspace(lo, hi, n + 2)[1:-1]
+        lam = np.array([np.linalg.eigvalsh(p.conj().T @ Q @ p).max() for p in responses(aug, ws)])
+        if lam.max() > 0:
+            out.append(ws[[np.argmax(lam)]])
+    return np.unique(np.concatenate(out))
+
+
+def initial_grid(aug: Augmented, n: int) -> np.ndarray:
+    """``n`` uniform frequencies in ``[0, pi]`` plus the angles of lightly damped poles."""
+    poles = np.linalg.eigvals(aug.A) if aug.nX else np.zeros(0)
+    res = np.abs(np.angle(poles[np.abs(poles) > 0.8]))
+    return np.unique(np.concatenate([np.linspace(0.0, np.pi, n), res]))
+
+
+def grid_problem(aug: Augmented, terms, omegas: np.ndarray, eps: float):
+    """The grid LMIs ``Lambda(w_k) + eps I <= 0``; returns (gamma2, constraints).
+
+    Each Hermitian ``Lambda = Lr + i Li`` is imposed through its real embedding
+    ``[[Lr, -Li], [Li, Lr]] <= 0``, assembled with numpy: for ``Z = Zr + i Zi`` and real M,
+    ``Z^* M Z`` embeds as ``A1' M A1 + A2' M A2`` with ``A1 = [Zr, -Zi]``, ``A2 = [Zi, Zr]``.
+    """
+    g = cp.Variable(nonneg=True, name="gamma2")
+    Fy, Fd = aug.perf()
+    cons = []
+    for phi in responses(aug, omegas):
+        real = bool(np.all(np.abs(phi.imag) < 1e-14))
+        embed = ((lambda Z: [Z.real]) if real else
+                 (lambda Z: [np.hstack([Z.real, -Z.imag]), np.hstack([Z.imag, Z.real])]))
+        n = phi.shape[1] * (1 if real else 2)
+        const = sum((Y.T @ Y for Y in embed(Fy @ phi)), eps * np.eye(n))
+        dd = sum(Y.T @ Y for Y in embed(Fd @ phi))
+        parts = [Y.T @ M @ Y for F, M in terms for Y in embed(F @ phi)]
+        L = sum(parts, const) - g * dd
+        cons.append(0.5 * (L + L.T) << 0)
+    return g, cons
+
+
+def numeric_Q(aug: Augmented, numeric_terms, gamma2: float, eps: float) -> np.ndarray:
+    """The constant quadratic form ``Q`` at given multipliers."""
+    Fy, Fd = aug.perf()
+    return quadratic_form(numeric_terms, Fy, Fd, gamma2, eps)

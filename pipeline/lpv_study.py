@@ -1,0 +1,112 @@
+"""Command ``python -m pipeline.lpv_study``: PNLSS -> LPV -> LFT on the UAS EOM or a small system.
+
+Prints the per-equation library sizes, non-zeros and held-out errors, the scheduling
+parameters rho, the Delta block sizes r_i with their total and the naive size, and the time of
+each stage. For the UAS EOM (default envelope :func:`lftgym.systems.uas.envelope.default_envelope`,
+trim at 25 m/s straight and level) it reports both the automatic priority order and the
+paper's order (body velocity v first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+# Small dense matrices: multithreaded BLAS only adds contention here (20x slower measured on a
+# shared 2-core machine); set before numpy loads, and only where the caller has not chosen.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+
+from lftgym.systems import small
+from lftgym.systems.uas import eom, trim
+from lftgym.systems.uas.envelope import default_envelope
+from pipeline.lft import block_lower_bounds, naive_size, realize
+from pipeline.lpv import LPVFactorization
+from pipeline.pnlss import PNLSS
+
+SYSTEMS = ("uas", "pendulum", "duffing", "academic")
+
+
+def load(name: str):
+    """``(system, envelope, x0, u0, paper_order)`` of a study system."""
+    if name == "uas":
+        condition = trim(airspeed=25.0)
+        return eom(), default_envelope(), condition.x, condition.u, ["u", "v", "w"]
+    made = getattr(small, name)()
+    return made.system, made.envelope, made.x0, made.u0, None
+
+
+def run(name: str = "uas", *, samples: int = 5000, degree: int = 3, seed: int = 0, dt: float = 0.02,
+        sample: str = "envelope") -> dict:
+    """Run the three stages and return the fitted objects, LFTs and timings."""
+    system, envelope, x0, u0, paper_order = load(name)
+    est = PNLSS(dt=dt, degree=degree, n_samples=samples, seed=seed, sample=sample).fit(
+        system, envelope, x0, u0)
+    timings = dict(est.timings_)
+    start = time.perf_counter()
+    auto = LPVFactorization().fit(est.model_)
+    timings["order search"] = time.perf_counter() - start
+    results = {"auto": auto}
+    if paper_order is not None:
+        results["paper (v first)"] = LPVFactorization(order=paper_order).fit(est.model_)
+    lfts = {}
+    for label, fact in results.items():
+        start = time.perf_counter()
+        lfts[label] = realize(fact.lpv_, dt=dt)
+        timings[f"realisation, {label}"] = time.perf_counter() - start
+    return {"system": system, "envelope": envelope, "pnlss": est, "factorizations": results,
+            "lfts": lfts, "timings": timings}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command line entry point."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--system", choices=SYSTEMS, default="uas")
+    parser.add_argument("--samples", type=int, default=5000, help="training samples (default 5000)")
+    parser.add_argument("--degree", type=int, default=3, help="largest monomial degree p (default 3)")
+    parser.add_argument("--seed", type=int, default=0, help="Halton scrambling seed (default 0)")
+    parser.add_argument("--dt", type=float, default=0.02, help="sample time tau in s (default 0.02)")
+    parser.add_argument("--sample", choices=("envelope", "nonlinear"), default="envelope",
+                        help="vary every envelope variable (default) or only those entering f "
+                             "nonlinearly, the others at trim (as the paper's case study)")
+    args = parser.parse_args(argv)
+    out = run(args.system, samples=args.samples, degree=args.degree, seed=args.seed, dt=args.dt,
+              sample=args.sample)
+    est = out["pnlss"]
+    print(f"system {out['system'].name}: n = {out['system'].n}, nu = {out['system'].nu}, "
+          f"tau = {args.dt} s, degree {args.degree}, {args.samples} training samples "
+          f"(+{est.n_holdout_} held out), seed {args.seed}, sampling: {args.sample}")
+    print(f"envelope: {out['envelope']}")
+    print(f"RK4 substeps per step: {est.substeps_}")
+    print("per equation: library size (lib) vs full library, non-zeros, held-out one-step error "
+          "relative to ||x(k+1)|| for PNLSS and for the linear model, and the unexplained fraction "
+          "of the discrepancy")
+    print(est.format_report())
+    total_lib = sum(r.library_size for r in est.report_)
+    total_nnz = sum(r.nonzeros for r in est.report_)
+    print(f"total: library {total_lib}, non-zeros {total_nnz}")
+    for label, fact in out["factorizations"].items():
+        lft = out["lfts"][label]
+        print(f"\norder {label}: {list(fact.order_)}")
+        print(f"  rho = {list(fact.lpv_.param_names)} ({fact.lpv_.n_params} parameters, "
+              f"{len(fact.lpv_.exponents)} terms, degree {fact.lpv_.degree})")
+        print(f"  r_i = {lft.block_sizes}")
+        bounds = block_lower_bounds(fact.lpv_)
+        print(f"  lower bounds on r_i (univariate Hankel ranks) = {bounds}, sum {sum(bounds.values())}"
+              f"{': the realisation is minimal' if bounds == lft.block_sizes else ''}")
+        print(f"  Delta size {lft.size} x {lft.size} (naive: {naive_size(fact.lpv_)} with a rank "
+              f"factor per term, {naive_size(fact.lpv_, by='entry')} with one per scalar entry)")
+        rho = np.random.default_rng(0).uniform(-1, 1, (16, fact.lpv_.n_params))
+        err = np.linalg.norm(lft.matrices(rho) - fact.lpv_.matrices(rho), axis=(1, 2))
+        print(f"  LFT vs LPV max relative error at 16 random rho: "
+              f"{np.max(err / np.linalg.norm(fact.lpv_.matrices(rho), axis=(1, 2))):.2e}")
+    print("\ntimings (s):")
+    for stage, seconds in out["timings"].items():
+        print(f"  {stage:>28}: {seconds:8.3f}")
+
+
+if __name__ == "__main__":
+    main()
