@@ -115,6 +115,9 @@ def test_cfnn_training_drives_loss_near_zero_on_rank_m_data(lpv3):
     # a limit (small encoder weights, large decoder weights), so the loss keeps falling slowly.
     assert fit.history_[0]["val_loss"] > 0.3 * baseline and fit.best_epoch_ > 30
     assert fit.val_loss_ < 1e-2 * baseline
+    # A network whose decoder inverts its encoder (PCA start, tanh in its linear range): ~0.
+    inverse = CFNN(m=1, max_epochs=1, seed=1).fit(lpv3, W1, z)
+    assert inverse.history_[0]["val_loss"] < 1e-5 * baseline
 
 
 def test_cfnn_is_reproducible_with_a_seed(lpv3):
@@ -180,6 +183,10 @@ def test_bad_inputs_get_clear_errors(lpv3):
         CFNN(m=1).fit(lpv3, W1[:, :4], z)
     with pytest.raises(ConfigError, match="not fitted"):
         CFNN(m=1).reduce()
+    with pytest.raises(ConfigError, match="not fitted"):
+        PCAReduction(m=1).reduce()
+    with pytest.raises(ConfigError, match="val_fraction"):
+        CFNN(m=1, val_fraction=1.0).fit(lpv3, W1, z)
     with pytest.raises(ConfigError, match="m must"):
         CascadeNet(W1, 3)
 
@@ -217,3 +224,15 @@ def test_regularised_adam_steps_on_the_whole_objective(lpv3):
         opt_b.step()
     for pa, pb in zip(a.parameters(), b.parameters()):
         np.testing.assert_allclose(pa.detach().numpy(), pb.detach().numpy(), rtol=1e-12, atol=1e-14)
+
+
+def test_trajectories_are_split_whole(lpv3):
+    from pipeline.cfnn import prepare_data
+
+    z = np.random.default_rng(16).normal(size=(10, 40, 5))
+    d = prepare_data(lpv3, selection(3, 5), z, m=1, val_fraction=0.2, min_train=128, seed=0)
+    assert d.val.size == 2 * 40 and d.train.size == 8 * 40
+    assert np.intersect1d(d.val, d.train).size == 0
+    # Whole flights: each held-out trajectory's 40 samples are all in validation.
+    assert np.all(np.bincount(d.val // 40, minlength=10)[np.unique(d.val // 40)] == 40)
+    np.testing.assert_array_equal(d.z, z.reshape(-1, 5))

@@ -18,8 +18,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true",
                         help="small version (8 flights of 30 s, 5 epochs): about a minute")
     parser.add_argument("--out", type=Path, help="write the rows (and the set-up) to this JSON file")
-    parser.add_argument("--flights", type=int, help="closed-loop flights (default 36, quick 8)")
-    parser.add_argument("--duration", type=float, help="flight length in s (default 60, quick 30)")
+    parser.add_argument("--flights", type=int, help="closed-loop flights (default 72, quick 8)")
+    parser.add_argument("--duration", type=float, default=30.0, help="flight length in s (default 30)")
     parser.add_argument("--epochs", type=int, help="max epochs per m (default 30, quick 5)")
     parser.add_argument("--patience", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -27,8 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--m", type=int, nargs="+", help="reduced sizes (default l-1 .. 1)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    flights = args.flights or (8 if args.quick else 36)
-    duration = args.duration or (30.0 if args.quick else 60.0)
+    flights = args.flights or (8 if args.quick else 72)
+    duration = args.duration
     epochs = args.epochs or (5 if args.quick else 30)
     torch.set_num_threads(1)
     case = uas_case(n_flights=flights, duration=duration, seed=args.seed)

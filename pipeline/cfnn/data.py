@@ -57,11 +57,13 @@ def prepare_data(lpv: PolyLPV, W1, data, *, m: int, val_fraction: float, min_tra
     W1 : array, shape (l, n + nu)
         Fixed first layer, ``rho = W1 z_bar``.
     data : array, shape (N, n + nu) or (batch, K, n + nu)
-        Samples of ``z_bar = [x_bar; u_bar]``; trajectories are flattened into samples.
+        Samples of ``z_bar = [x_bar; u_bar]``, or ``batch`` trajectories of ``K`` samples.
     m : int
         Number of reduced parameters.
     val_fraction : float
-        Share of samples held out for validation, in (0, 1).
+        Share held out for validation, in (0, 1): of the samples, or, for trajectories (with at
+        least two), of the whole trajectories, so that validation measures the loss on flights
+        the network has not seen.
     min_train : int
         Least number of training samples (e.g. one minibatch).
     seed : int or None
@@ -69,17 +71,23 @@ def prepare_data(lpv: PolyLPV, W1, data, *, m: int, val_fraction: float, min_tra
     """
     W1 = check_reduction_inputs(lpv, W1, m)
     z = as_finite_array(data, "data (samples of z_bar = [x_bar; u_bar])", last_dim=W1.shape[1])
-    z = z.reshape(-1, W1.shape[1])
     if not 0.0 < float(val_fraction) < 1.0:
         raise ConfigError(f"val_fraction must lie in (0, 1), got {val_fraction}")
-    n = z.shape[0]
-    n_val = max(1, int(round(float(val_fraction) * n)))
-    if n - n_val < min_train:
-        raise ShapeError(f"the data set has {n} samples, {n - n_val} for training after holding out "
-                         f"{n_val} for validation: fewer than {min_train} (one minibatch); pass more "
-                         f"samples or a smaller batch_size")
-    order = np.random.default_rng(seed).permutation(n)
-    return ReductionData(z, z @ W1.T, np.sort(order[n_val:]), np.sort(order[:n_val]))
+    groups, per_group = (z.shape[0], z.shape[1]) if z.ndim == 3 and z.shape[0] >= 2 else (None, 1)
+    z = z.reshape(-1, W1.shape[1])
+    units = groups if groups is not None else z.shape[0]
+    n_val = min(max(1, int(round(float(val_fraction) * units))), units - 1)
+    n_train = (units - n_val) * per_group
+    if n_train < min_train:
+        raise ShapeError(f"the data set has {z.shape[0]} samples, {n_train} for training after holding "
+                         f"out {z.shape[0] - n_train} for validation: fewer than {min_train} (one "
+                         f"minibatch); pass more samples or a smaller batch_size")
+    order = np.random.default_rng(seed).permutation(units)
+    val, train = np.sort(order[:n_val]), np.sort(order[n_val:])
+    if groups is not None:                          # trajectory indices -> sample indices
+        steps = np.arange(per_group)
+        val, train = (val[:, None] * per_group + steps).ravel(), (train[:, None] * per_group + steps).ravel()
+    return ReductionData(z, z @ W1.T, train, val)
 
 
 def principal_axes(rho: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:

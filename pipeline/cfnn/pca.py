@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from lftgym.errors import ConfigError
 from lftgym.polylpv import PolyLPV
 from pipeline.cfnn.data import prepare_data, principal_axes
 from pipeline.cfnn.reduced import Encoder, ReducedSystem, build_reduced
@@ -60,5 +61,7 @@ class PCAReduction:
 
     def reduce(self, *, trajectories=None, realize: bool = False) -> ReducedSystem:
         """The reduced system ``M(V mu + mean)``; see :func:`~pipeline.cfnn.reduced.build_reduced`."""
+        if not hasattr(self, "V_"):
+            raise ConfigError("this PCAReduction is not fitted yet: call fit(lpv, W1, data) first")
         return build_reduced(self.lpv_, self.encoder_, self.V_, self.mean_, trajectories=trajectories,
                              realize=realize)

@@ -12,6 +12,7 @@ from lftgym._checks import as_finite_array
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.lft import LFT
 from lftgym.polylpv import PolyLPV
+from pipeline.lft import realize as realize_lft
 
 Poly = dict[tuple[int, ...], float]
 
@@ -236,9 +237,6 @@ def build_reduced(lpv: PolyLPV, encoder: Encoder, W, b, *, trajectories=None,
     mu_bounds = dmu_bound = None
     if trajectories is not None:
         mu_bounds, dmu_bound = trajectory_bounds(encoder(as_finite_array(trajectories, "trajectories")))
-    lft = None
-    if realize:
-        from pipeline.lft import realize as realize_lft
-        lft = realize_lft(reduced)
+    lft = realize_lft(reduced) if realize else None
     return ReducedSystem(reduced, encoder, np.asarray(W, float), np.asarray(b, float), lft,
                          mu_bounds, dmu_bound)

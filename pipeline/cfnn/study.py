@@ -17,8 +17,14 @@ import numpy as np
 
 from lftgym.errors import ConfigError
 from lftgym.polylpv import PolyLPV
+from lftgym.systems.uas import eom, trim
+from lftgym.systems.uas.closed_loop import ClosedLoop
+from lftgym.systems.uas.envelope import default_envelope, flight_variables
 from pipeline.cfnn.pca import PCAReduction
 from pipeline.cfnn.training import CFNN
+from pipeline.lft import realize as realize_lft
+from pipeline.lpv import LPVFactorization
+from pipeline.pnlss import PNLSS
 
 
 @dataclass(frozen=True)
@@ -66,9 +72,6 @@ def uas_flights(*, n_flights: int, duration: float, seed: int = 0) -> tuple[np.n
     info : dict
         ``flights``, ``kept``, ``seconds``.
     """
-    from lftgym.systems.uas.closed_loop import ClosedLoop
-    from lftgym.systems.uas.envelope import default_envelope, flight_variables
-
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     deg, n_points = np.pi / 180.0, 6
@@ -98,19 +101,13 @@ def uas_flights(*, n_flights: int, duration: float, seed: int = 0) -> tuple[np.n
 
 def uas_case(*, n_flights: int, duration: float, pnlss_samples: int = 2000, seed: int = 0) -> Case:
     """The UAS EOM case: PNLSS (degree 3), LPV with v first, flights for the data set."""
-    from lftgym.systems.uas import eom, trim
-    from lftgym.systems.uas.envelope import default_envelope
-    from pipeline.lft import realize
-    from pipeline.lpv import LPVFactorization
-    from pipeline.pnlss import PNLSS
-
     start = time.perf_counter()
     condition = trim(25.0)
     pnlss = PNLSS(dt=0.02, degree=3, n_samples=pnlss_samples, seed=seed).fit(
         eom(), default_envelope(), condition.x, condition.u)
     factor = LPVFactorization(order=["u", "v", "w"]).fit(pnlss.model_)
     z, _ = uas_flights(n_flights=n_flights, duration=duration, seed=seed)
-    return Case("uas-eom", factor.lpv_, factor.scheduling_matrix_, z, realize(factor.lpv_).size,
+    return Case("uas-eom", factor.lpv_, factor.scheduling_matrix_, z, realize_lft(factor.lpv_).size,
                 time.perf_counter() - start)
 
 

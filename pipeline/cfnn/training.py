@@ -17,14 +17,22 @@ from pipeline.cfnn.reduced import Encoder, ReducedSystem, build_reduced
 from pipeline.cfnn.torch_lpv import TorchPolyLPV
 
 
+#: With init="pca", the largest |mu| at the start is 1 / PCA_INIT_MARGIN (tanh linear to 0.3 %).
+PCA_INIT_MARGIN = 10.0
+
+
 @contextlib.contextmanager
 def _deterministic_torch(n_threads: int):
-    """Deterministic kernels and a fixed thread count for the block; the previous settings after."""
+    """Deterministic kernels, a fixed thread count and a private global RNG state for the block.
+
+    The previous settings and the caller's RNG state are restored afterwards.
+    """
     threads, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(n_threads)
     torch.use_deterministic_algorithms(True)
     try:
-        yield
+        with torch.random.fork_rng(devices=[]):
+            yield
     finally:
         torch.use_deterministic_algorithms(det)
         torch.set_num_threads(threads)
@@ -129,9 +137,11 @@ class CFNN:
                          scale=scale)
         if self.init == "pca":
             mean, V = principal_axes(rho, self.m)
-            # mu starts at PCA's coordinates divided by ten times their largest magnitude, where
-            # tanh is linear to 0.3 %: the initial loss is PCA's loss.
-            gain = 10.0 * np.abs((rho - mean) @ V).max(axis=0)
+            # mu starts at PCA's coordinates divided by PCA_INIT_MARGIN times their largest
+            # magnitude, where tanh is nearly linear: the initial loss is about PCA's loss.
+            # (One common gain for all directions, which keeps small-variance directions further
+            # from saturation, gave worse validation losses on the UAS study at m = 5..2.)
+            gain = PCA_INIT_MARGIN * np.abs((rho - mean) @ V).max(axis=0)
             gain = np.where(gain > 0, gain, 1.0)
             with torch.no_grad():
                 net.encoder[0].weight.copy_(torch.as_tensor((V * scale[:, None]).T / gain[:, None]))

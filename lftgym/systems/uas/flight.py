@@ -134,9 +134,9 @@ def format_summary(summary: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Command line: ``python -m lftgym.systems.uas.flight [--out-dir DIR]``."""
+    """Command line: ``python -m lftgym.systems.uas.flight [--out DIR]``."""
     parser = argparse.ArgumentParser(description="Fly the 60 s UAS demo flight and plot it.")
-    parser.add_argument("--out-dir", default=".", help="folder for uas_flight.png")
+    parser.add_argument("--out", "--out-dir", dest="out_dir", default=".", help="folder for uas_flight.png")
     run_flight(parser.parse_args(argv).out_dir)
 
 
