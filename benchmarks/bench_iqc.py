@@ -11,6 +11,7 @@ Usage::
     python benchmarks/bench_iqc.py                       # all cases up to "large", both solvers
     python benchmarks/bench_iqc.py --cases case --timeout 600
     python benchmarks/bench_iqc.py --methods kyp frequency --solvers CLARABEL SCS
+    python benchmarks/bench_iqc.py --sizes --cases tiny small medium large case
 """
 
 from __future__ import annotations
@@ -62,14 +63,42 @@ def run_one(name: str, solver: str, method: str) -> dict:
                 solver_status=res.solver_status)
 
 
+def sizes(name: str) -> str:
+    """Sizes of the KYP SDP of one case, assembled but not solved."""
+    from pipeline.iqc.analysis import assemble
+
+    lft, unc, signals = build(name)
+    t0 = time.perf_counter()
+    aug, mults, terms, cons = assemble(lft, unc, signals=signals)
+    t_asm = time.perf_counter() - t0
+    n_mult = sum(v.size for m in mults for v in m.variables)
+    n_p = aug.nX * (aug.nX + 1) // 2
+    return (f"{name:7s} states {aug.nX:4d} (plant {aug.sig.nx}) inputs {aug.sig.nU:4d} LMI dim {aug.dim:4d} "
+            f"multiplier vars {n_mult:6d} P vars {n_p:6d} numpy assembly {t_asm:.3f} s")
+
+
+def _limit_memory(gb: float) -> None:
+    import resource
+
+    limit = int(gb * 2 ** 30)
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="+", default=["tiny", "small", "medium", "large"], choices=list(CASES))
     ap.add_argument("--solvers", nargs="+", default=["CLARABEL", "SCS"])
     ap.add_argument("--methods", nargs="+", default=["kyp"], choices=["kyp", "frequency"])
     ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit per solve (s)")
+    ap.add_argument("--max-memory-gb", type=float, default=6.0,
+                    help="address-space limit of each solve's subprocess (the machine is shared)")
+    ap.add_argument("--sizes", action="store_true", help="only print the SDP sizes of the cases")
     ap.add_argument("--one", nargs=3, metavar=("CASE", "SOLVER", "METHOD"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.sizes:
+        for name in args.cases:
+            print(sizes(name))
+        return
     if args.one:
         print(json.dumps(run_one(*args.one)))
         return
@@ -83,9 +112,12 @@ def main() -> None:
                 cmd = [sys.executable, __file__, "--one", name, solver, method]
                 t0 = time.perf_counter()
                 try:
-                    out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
+                    out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
+                                         preexec_fn=lambda: _limit_memory(args.max_memory_gb))
                     r = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
-                    err = "" if r else (out.stderr.strip().splitlines() or ["?"])[-1][:60]
+                    err = "" if r else (f"crashed: signal {-out.returncode} (memory limit "
+                                        f"{args.max_memory_gb:g} GB?)" if out.returncode < 0 else
+                                        (out.stderr.strip().splitlines() or ["?"])[-1][:70])
                 except subprocess.TimeoutExpired:
                     r, err = None, f"not finished within {args.timeout:.0f} s"
                 if r is None:

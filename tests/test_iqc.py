@@ -53,7 +53,7 @@ def test_no_uncertainty_gives_hinf_norm(method, solver):
     res = analyze(lft, {}, solver=solver, method=method)
     assert res.verified and res.status == "verified"
     assert res.gamma == pytest.approx(hinf_norm(_nominal(lft))[0], rel=1e-4)
-    assert res.lmi_dim == (4 + 2 if method == "kyp" else 4 + 2)
+    assert res.lmi_dim == (4 + 2 if method == "kyp" else 2)
 
 
 def test_performance_channels_select_a_subsystem():
@@ -164,15 +164,19 @@ def test_band_weights_are_the_band_integrals():
     assert np.allclose(w, expect, rtol=1e-10)
 
 
-def test_banded_white_lies_between_band_rms_and_hinf():
+@pytest.mark.parametrize("method", ["kyp", "frequency"])
+def test_banded_white_lies_between_band_rms_and_hinf(method):
     # x(k+1) = 0.9 x + d, y = x: low-pass with ||G||_inf = 10.
     lft = LFT(np.array([[0.9, 1.0], [1.0, 0.0]]), 1, {}, 1, 1, dt=1.0)
     omega = 2 * np.pi / 3
-    res = analyze(lft, {}, signals=[BandedWhite(channels=[0], omega=omega, poles=(-0.9, 0.9))])
+    res = analyze(lft, {}, signals=[BandedWhite(channels=[0], omega=omega, poles=(-0.9, 0.9))],
+                  method=method)
     assert res.verified
     # every signal in the set has a flat spectrum on the band: its gain is the band rms of |G|
     rms = math.sqrt(quad(lambda t: 1 / abs(np.exp(1j * t) - 0.9) ** 2, 0, omega)[0] / omega)
-    assert rms <= res.gamma < 0.8 * 10.0
+    assert rms <= res.gamma
+    # |G|^2 = 1/|z - 0.9|^2 lies in the span of the multiplier basis (pole 0.9): the bound is tight
+    assert res.gamma == pytest.approx(rms, rel=1e-3)
     plain = analyze(lft, {})
     assert plain.gamma == pytest.approx(10.0, rel=1e-4)
 
@@ -208,3 +212,49 @@ def test_infeasible_problem_is_reported():
 def test_bad_input_raises_clear_errors(sltv_lft, make, match):
     with pytest.raises(ConfigError, match=match):
         make(sltv_lft)
+
+
+def test_swapping_identity_of_the_rate_bounded_multiplier():
+    # rho(k) [v; xi^v(k)] = [w; s(k)] exactly, with s(k+1) = A s + B w + q, q = delta eta,
+    # eta(k) = xi^v(k+1): the identity the rate-bounded multiplier rests on.
+    from pipeline.iqc.multipliers import chain_basis
+    rng = np.random.default_rng(5)
+    f = chain_basis(3, -0.4).kron(2)
+    T = 40
+    v = rng.standard_normal((T, 2))
+    rho = np.cumsum(rng.uniform(-0.2, 0.2, T + 1))
+    xi, s = np.zeros(4), np.zeros(4)
+    for k in range(T):
+        w = rho[k] * v[k]
+        assert np.allclose(rho[k] * np.concatenate([v[k], xi]), np.concatenate([w, s]), atol=1e-12)
+        eta = f.A @ xi + f.B @ v[k]
+        s = f.A @ s + f.B @ w + (rho[k + 1] - rho[k]) * eta
+        xi = eta
+
+
+def test_well_posedness_test():
+    from pipeline.iqc.analysis import assemble, well_posed
+
+    def lft_with(gww):
+        G = np.zeros((1 + 2 + 1, 1 + 2 + 1))
+        G[0, 0], G[0, 3], G[3, 0] = 0.5, 1.0, 1.0
+        G[1:3, 1:3] = gww
+        return LFT(G, 1, {"a": 1, "b": 1}, 1, 1, dt=1.0)
+
+    unc = {"a": SLTV((-1, 1)), "b": SLTV((-1, 1))}
+    for gww, expect in (([[0.0, 5.0], [0.0, 0.0]], True), ([[0.0, 2.0], [2.0, 0.0]], False)):
+        aug, mults, _, _ = assemble(lft_with(np.array(gww)), unc)
+        assert well_posed(aug.sig, mults) is expect
+    res = analyze(lft_with(np.array([[0.0, 2.0], [2.0, 0.0]])), unc)
+    assert not res.verified and res.gamma is None
+
+
+def test_recentring_preserves_the_lpv_matrices():
+    from pipeline.iqc.analysis import recentre
+    lft = random_lft(3, {"a": 2, "b": 1}, 2, 2, seed=9)
+    centers = np.array([0.3, 0.3, -0.4])
+    p = recentre(lft, centers)
+    G = np.block([[p["xx"], p["xw"], p["xu"]], [p["wx"], p["ww"], p["wu"]], [p["yx"], p["yw"], p["yu"]]])
+    shifted = LFT(G, 3, {"a": 2, "b": 1}, 2, 2, dt=1.0)
+    rho = np.array([[0.5, -0.2], [-0.1, 0.6]])
+    assert np.allclose(shifted.matrices(rho - [0.3, -0.4]), lft.matrices(rho), atol=1e-12)

@@ -55,6 +55,17 @@ class IQCResult:
     max_eig : float or None
         Largest eigenvalue of the LMI at the verified point (KYP route), or of
         ``Lambda(0)`` (frequency route).
+    assembly_time, solve_time, verify_time : float
+        Seconds: building the problem (numpy and cvxpy compilation), the solver's own time
+        (all solves), and the certificate checks.
+    lmi_dim : int
+        Size of the KYP LMI (augmented states plus free inputs), or of each grid LMI (free
+        inputs, complex Hermitian) for the frequency route.
+    n_variables : int
+        Number of scalar decision variables of the (last) SDP.
+    multipliers : dict
+        Per block or signal name, the multiplier matrices found (``D``, ``G``, ``D2``, ``G2``,
+        ``X``, ``x``), made exactly feasible.
     """
 
     gamma: float | None
@@ -90,9 +101,11 @@ def recentre(lft: LFT, centers: np.ndarray) -> dict[str, np.ndarray]:
     """
     part = lft.partition()
     nw = lft.size
-    S = np.linalg.solve(np.eye(nw) - part["ww"] * centers[None, :], np.eye(nw)) if nw else np.eye(0)
-    if nw and not np.all(np.isfinite(S)):
-        raise ShapeError("the LFT is not well posed at the centre of the SLTV bounds")
+    try:
+        S = np.linalg.solve(np.eye(nw) - part["ww"] * centers[None, :], np.eye(nw))
+    except np.linalg.LinAlgError as exc:
+        raise ShapeError("the LFT is not well posed at the centre of the SLTV bounds "
+                         "(I - G_ww C is singular); check G or the bounds") from exc
     out = {}
     for c in "xwu":
         gw = part["w" + c]
@@ -148,8 +161,44 @@ def _multipliers(lft: LFT, uncertainties: Mapping, inputs: list[int], signals: S
     return mults, centers, np.asarray(keep, dtype=int), n_q
 
 
+def well_posed(sig: PlantSignals, mults) -> bool:
+    """Sufficient test that ``I - G_ww Delta`` is invertible for every admissible Delta.
+
+    For a grouping of the channels into blocks ``Delta_j`` with ``||Delta_j|| <= b_j``, the
+    spectral radius of ``G_ww Delta`` is at most that of ``N_ij = ||G_ww[i, j]|| b_j``, so
+    ``rho(N) < 1`` suffices. Three groupings are tried: every SLTV channel alone (a superset of
+    ``rho I``; it proves the nilpotent G_ww of LFTs realised from polynomial LPV models), one group
+    per block, and a single group (``||G_ww diag(b)|| < 1``).
+    """
+    fine, coarse = [], []
+    for m in mults:
+        if isinstance(m, (SLTVMultiplier, NormBoundedMultiplier)):
+            b = m.desc.radius if isinstance(m, SLTVMultiplier) else m.desc.beta
+            r, c = list(m.phi_rows), list(sig.theta_pos[m.theta_cols])
+            coarse.append((r, c, b))
+            fine += ([([i], [j], b) for i, j in zip(r, c)] if isinstance(m, SLTVMultiplier)
+                     else [(r, c, b)])
+    if not coarse:
+        return True
+    gww = sig.phi(slice(None))[:, sig.nx:sig.nx + sig.n_theta]
+    rows = [i for r, _, _ in coarse for i in r]
+    cols = np.concatenate([c for _, c, _ in coarse])
+    scale = np.concatenate([np.full(len(c), b) for _, c, b in coarse])
+    if np.linalg.norm(gww[np.ix_(rows, cols)] * scale, 2) < 1.0:
+        return True
+    for groups in (fine, coarse):
+        N = np.array([[np.linalg.norm(gww[np.ix_(ri, cj)], 2) * b for _, cj, b in groups]
+                      for ri, _, _ in groups])
+        if np.max(np.abs(np.linalg.eigvals(N))) < 1.0:
+            return True
+    return False
+
+
 def _numeric(mults, aug):
     terms, problems = [], []
+    if not well_posed(aug.sig, mults):
+        problems.append("well-posedness of the loop (I - G_ww Delta invertible) could not be "
+                        "established by the block small-gain test")
     for m in mults:
         terms += m.numeric_terms(aug, aug.sig)
         if isinstance(m, NormBoundedMultiplier):
@@ -207,6 +256,25 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
     solver = _check_solver(solver)
     if method not in ("kyp", "frequency"):
         raise ConfigError(f"method must be 'kyp' or 'frequency', got {method!r}")
+    base = dict(solver=solver, method=method)
+    assembled = assemble(lft, uncertainties, performance, signals)
+    if assembled is None:
+        return IQCResult(gamma=math.inf, verified=False, status="unstable nominal", **base,
+                         message="the LFT at the centre of the parameter bounds is not Schur stable")
+    aug, mults, terms, cons = assembled
+    if method == "kyp":
+        return _run_kyp(aug, mults, terms, cons, solver, solver_options, eps, verbose, t0, base)
+    return _run_frequency(aug, mults, terms, cons, solver, solver_options, eps, grid, max_rounds,
+                          verbose, t0, base)
+
+
+def assemble(lft: LFT, uncertainties: Mapping, performance: L2Gain | None = None,
+             signals: Sequence[BandedWhite] = ()):
+    """Validate the inputs and build the augmented system, multipliers, LMI terms and constraints.
+
+    Returns ``(aug, multipliers, terms, constraints)``, or None when the re-centred nominal is
+    not Schur stable. Used by :func:`analyze`; handy to size a problem without solving it.
+    """
     if lft.dt is None:
         raise ConfigError("analyze needs a discrete-time LFT (dt set); discretise it first")
     if not isinstance(uncertainties, Mapping):
@@ -214,26 +282,23 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
     inputs, outputs = (performance or L2Gain()).resolve(lft.nu, lft.ny)
     mults, centers, keep, n_q = _multipliers(lft, uncertainties, inputs, signals)
     sig = PlantSignals(recentre(lft, centers), keep, n_q, inputs, outputs)
-    base = dict(solver=solver, method=method)
     if sig.nx and np.max(np.abs(np.linalg.eigvals(sig.A))) >= 1.0:
-        return IQCResult(gamma=math.inf, verified=False, status="unstable nominal", **base,
-                         message="the LFT at the centre of the parameter bounds is not Schur stable")
+        return None
     aug = Augmented(sig)
     for m in mults:
         m.register(aug, sig)
     aug.finalize()
     terms = [t for m in mults for t in m.terms(aug, sig)]
     cons = [c for m in mults for c in m.constraints()]
-    if method == "kyp":
-        return _run_kyp(aug, mults, terms, cons, solver, solver_options, eps, verbose, t0, base)
-    return _run_frequency(aug, mults, terms, cons, solver, solver_options, eps, grid, max_rounds,
-                          verbose, t0, base)
+    return aug, mults, terms, cons
 
 
 def _finish(problem, aug, status, msg, t_build, t_solve, base, **extra) -> IQCResult:
     nvar = sum(v.size for v in problem.variables())
+    # the frequency route's LMIs are nU x nU (complex), the KYP LMI is (nX + nU) x (nX + nU)
+    dim = aug.sig.nU if base["method"] == "frequency" else aug.dim
     return IQCResult(gamma=None, verified=False, status=status, solver_status=status if not msg else msg,
-                     assembly_time=t_build, solve_time=t_solve, lmi_dim=aug.dim, n_variables=nvar,
+                     assembly_time=t_build, solve_time=t_solve, lmi_dim=dim, n_variables=nvar,
                      **base, **extra)
 
 
@@ -242,31 +307,47 @@ def _outcome(status: str) -> str:
 
 
 def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -> IQCResult:
-    P, g, lmi_con = kyp_problem(aug, terms, eps)
+    """Solve the KYP SDP; if the point does not verify, re-solve with a 10x and 100x margin.
+
+    The margin is a cvxpy Parameter, so a re-solve reuses the compiled problem (and warm starts
+    solvers that support it): a first-order solver such as SCS may return a point that violates
+    the LMI by about its tolerance, which a larger margin absorbs.
+    """
+    margin = cp.Parameter(nonneg=True, value=eps, name="eps")
+    P, g, lmi_con = kyp_problem(aug, terms, margin)
     problem = cp.Problem(cp.Minimize(g), [lmi_con, *cons])
-    t_build = time.perf_counter() - t0
-    status, t_solve, msg = _solve(problem, solver, options, verbose)
-    t_build += getattr(problem, "compilation_time", 0.0) or 0.0
-    if g.value is None:
-        return _finish(problem, aug, _outcome(status), msg, t_build, t_solve, base)
-    t1 = time.perf_counter()
-    gamma2 = float(g.value)
-    num_terms, problems = _numeric(mults, aug)
-    Pv = P.value if aug.nX else P
+    t_build, t_solve, t_verify = time.perf_counter() - t0, 0.0, 0.0
     Fy, Fd = aug.perf()
-    verified_g, lam = None, None
-    for t in _BACKOFF if not problems else ():
-        g_try = gamma2 * (1 + t) + t
-        lam = max_eig(lmi(aug, Pv, quadratic_form(num_terms, Fy, Fd, g_try, 0.0)))
-        if lam < 0:
-            verified_g = g_try
+    for attempt, m in enumerate((eps, 10 * eps, 100 * eps)):
+        margin.value = m
+        status, ts, msg = _solve(problem, solver, options if attempt == 0 else
+                                 {**(options or {}), "warm_start": True}, verbose)
+        t_solve += ts
+        if attempt == 0:
+            t_build += getattr(problem, "compilation_time", 0.0) or 0.0
+        if g.value is None:
+            return _finish(problem, aug, _outcome(status), msg, t_build, t_solve, base)
+        t1 = time.perf_counter()
+        gamma2 = float(g.value)
+        num_terms, problems = _numeric(mults, aug)
+        Pv = P.value if aug.nX else P
+        verified_g, lam = None, None
+        for t in _BACKOFF if not problems else ():
+            g_try = gamma2 * (1 + t) + t
+            lam = max_eig(lmi(aug, Pv, quadratic_form(num_terms, Fy, Fd, g_try, 0.0)))
+            if lam < 0:
+                verified_g = g_try
+                break
+        t_verify += time.perf_counter() - t1
+        if verified_g is not None or problems:
             break
     res = _finish(problem, aug, "verified" if verified_g is not None else "unverified", "",
                   t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam,
                   multipliers={m.name: m.found() for m in mults})
-    res.solver_status, res.verify_time = status, time.perf_counter() - t1
+    res.solver_status, res.verify_time = status, t_verify
     if verified_g is not None:
         res.gamma, res.verified = math.sqrt(verified_g), True
+        res.message = f"margin eps = {margin.value:g}" + (" (re-solved)" if attempt else "")
     else:
         res.message = "; ".join(problems) or f"LMI at the returned point has eigenvalue {lam:.3e} >= 0"
     return res

@@ -61,9 +61,12 @@ def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, n
     if aug.nX == 0:
         return lam0 < 0, np.zeros(0), lam0
     z = pencil_eigenvalues(aug, Q)
-    near = z[np.abs(np.abs(z) - 1.0) < tol]
-    crossings = np.unique(np.round(np.abs(np.angle(near)), 12))
-    return bool(lam0 < 0 and crossings.size == 0), crossings, lam0
+    dist = np.abs(np.abs(z) - 1.0)
+    crossings = np.unique(np.round(np.abs(np.angle(z[dist < tol])), 12))
+    # cross-check: Lambda < 0 at a coarse grid and where eigenvalues come close to the circle
+    probe = np.concatenate([np.linspace(0, np.pi, 128), np.abs(np.angle(z[dist < 1e-3]))])
+    worst = max(np.linalg.eigvalsh(p.conj().T @ Q @ p).max() for p in responses(aug, probe))
+    return bool(lam0 < 0 and worst < 0 and crossings.size == 0), crossings, lam0
 
 
 def worst_frequencies(aug: Augmented, Q: np.ndarray, crossings: np.ndarray, n: int = 16) -> np.ndarray:
@@ -108,7 +111,10 @@ def grid_problem(aug: Augmented, terms, omegas: np.ndarray, eps: float):
         dd = sum(Y.T @ Y for Y in embed(Fd @ phi))
         parts = [Y.T @ M @ Y for F, M in terms for Y in embed(F @ phi)]
         L = sum(parts, const) - g * dd
-        cons.append(0.5 * (L + L.T) << 0)
+        # a positive scale per frequency (it does not change the constraint) helps the solvers
+        scale = 1.0 / max(1.0, max((np.abs(Y).max() for F, _ in terms for Y in embed(F @ phi)),
+                                   default=0.0) ** 2)
+        cons.append(scale * 0.5 * (L + L.T) << 0)
     return g, cons
 
 

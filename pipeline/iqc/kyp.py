@@ -160,8 +160,8 @@ def max_eig(M: np.ndarray) -> float:
     return float(sla.eigvalsh(symmetric(M)).max())
 
 
-def kyp_problem(aug: Augmented, terms, eps: float):
-    """The cvxpy KYP SDP: variables P and gamma^2; returns (P, gamma2, constraint)."""
+def kyp_problem(aug: Augmented, terms, eps):
+    """The cvxpy KYP SDP (``eps`` a float or a cvxpy Parameter); returns (P, gamma2, constraint)."""
     P = cp.Variable((aug.nX, aug.nX), symmetric=True, name="P") if aug.nX else np.zeros((0, 0))
     g = cp.Variable(nonneg=True, name="gamma2")
     Fy, Fd = aug.perf()
