@@ -11,6 +11,9 @@ best value any run found):
 - the falsification rate: seeds whose best reaches ``--threshold-fraction`` of the best known value;
 - wall time per run.
 
+On a shared machine run it with ``OPENBLAS_NUM_THREADS=1``: multi-threaded BLAS on busy cores
+slows the small linear algebra of CMA-ES (e.g. a 140 x 140 ``eigh``) by up to ~100x.
+
 Writes ``runs.csv`` (one row per run), ``summary.csv``, ``table.md``, ``results.json`` (with the
 curves and best parameters) and ``curves-<problem>.png`` to ``--out``, and prints the table.
 Examples::
@@ -152,14 +155,16 @@ def plot_curves(block: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for label in dict.fromkeys(r["agent"] for r in block["runs"]):
+    colours = plt.get_cmap("tab20").colors
+    for i, label in enumerate(dict.fromkeys(r["agent"] for r in block["runs"])):
         runs = [r for r in block["runs"] if r["agent"] == label]
         n = runs[0]["budget"]
         c = np.array([np.pad(r["curve"], (0, n - len(r["curve"])), mode="edge") for r in runs])
         c = c / block["best_known"]
         x = np.arange(1, n + 1)
-        line, = ax.plot(x, np.median(c, axis=0), label=label)
-        ax.fill_between(x, c.min(axis=0), c.max(axis=0), color=line.get_color(), alpha=0.15)
+        colour = colours[(2 * i) % 20 + (2 * i) // 20 % 2]
+        ax.plot(x, np.median(c, axis=0), label=label, color=colour)
+        ax.fill_between(x, c.min(axis=0), c.max(axis=0), color=colour, alpha=0.12)
     ax.axhline(0.99, color="k", lw=0.6, ls="--")
     ax.set_xscale("log")
     ax.set_xlabel("simulations")
@@ -250,10 +255,10 @@ def main(argv=None) -> int:
         print(f"problem {name}")
         blocks.append(run_problem(prob, env, agents, list(range(args.seeds)), args.budget,
                                   set(args.scaled), args.scale, args.threshold_fraction))
+        table = write_outputs(blocks, Path(args.out))  # after each problem: partial runs keep results
     if not blocks:
         print("no problem could be run", file=sys.stderr)
         return 1
-    table = write_outputs(blocks, Path(args.out))
     print(table)
     print(f"outputs in {args.out}/")
     return 0

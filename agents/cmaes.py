@@ -231,7 +231,7 @@ class CmaEs(Agent):
             first = not run.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
             n = min(1 if first else run.popsize, evaluator.remaining)
             trials = [run.study.ask(fixed_distributions=dists) for _ in range(n)]
-            params = np.array([[t.params[f"p{i}"] for i in range(dim)] for t in trials])
+            params = np.array([[p[f"p{i}"] for i in range(dim)] for p in (t.params for t in trials)])
             try:
                 values = evaluator.evaluate(params)
             except BaseException:
