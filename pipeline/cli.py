@@ -13,6 +13,11 @@ import sys
 COMMANDS = {
     "trim": ("lftgym.systems.uas.trim", "print the trim of the UAS at an airspeed and flight-path angle"),
     "flight": ("lftgym.systems.uas.flight", "fly the 60 s case-study flight and save its plot"),
+    "run": ("pipeline.__main__", "run the whole case study end to end and write its report"),
+    "lpv": ("pipeline.lpv_study", "PNLSS -> LPV -> LFT on the UAS EOM or a small system"),
+    "cfnn": ("pipeline.cfnn.__main__", "the CFNN parameter-reduction study (Table I)"),
+    "train": ("agents.train", "train an RL falsification agent"),
+    "benchmark": ("agents.benchmark", "benchmark the falsification agents"),
 }
 
 

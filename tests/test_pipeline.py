@@ -1,0 +1,161 @@
+"""The pipeline script end to end on a small system, its cache, and its errors (tiny budgets)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tomllib
+
+import numpy as np
+import pytest
+
+from lftgym.envelope import Envelope
+from lftgym.errors import ConfigError
+from lftgym.linearize import linearize
+from lftgym.system import NonlinearSystem
+from lftgym.systems.small import SmallSystem
+from pipeline.__main__ import main
+from pipeline.config import load_config
+from pipeline.iqc.hinf import hinf_norm
+from pipeline.report import write_report
+from pipeline.study import Study
+
+TINY = {"pnlss": {"samples": 200},
+        "coverage": {"budget": 12, "database": 12, "n_segments": 2, "segment_steps": 20},
+        "cfnn": {"ms": [1], "epochs": 1, "patience": 1, "batch_size": 32},
+        "error_gain": {"budget": 6, "sandwich_budget": 6, "n_segments": 2, "segment_steps": 20},
+        "iqc": {"ms": None, "method": "kyp", "timeout_s": 60.0}}
+
+
+def two_masses() -> SmallSystem:
+    """Two damped Duffing oscillators coupled by a linear spring: two scheduling parameters (q1, q2)."""
+
+    def f(x, u):
+        q1, r1, q2, r2 = (x[..., i] for i in range(4))
+        return np.stack([r1, -0.6 * r1 - q1 - q1**3 + 0.5 * (q2 - q1) + u[..., 0],
+                         r2, -0.6 * r2 - q2 - q2**3 + 0.5 * (q1 - q2)], axis=-1)
+
+    system = NonlinearSystem(f=f, state_names=("q1", "r1", "q2", "r2"), input_names=("force",),
+                             name="two-masses")
+    envelope = Envelope({"q1": (-1.0, 1.0), "r1": (-1.5, 1.5), "q2": (-1.0, 1.0), "r2": (-1.5, 1.5),
+                         "force": (-1.5, 1.5)})
+    return SmallSystem(system, envelope, np.zeros(4), np.zeros(1))
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    config = load_config(quick=True, overrides=TINY)
+    study = Study(config, out, small=two_masses())
+    results = study.run()
+    write_report(results, config, out)
+    return config, out, results
+
+
+def test_report_structure_and_numbers(quick_run):
+    config, out, results = quick_run
+    report = json.loads((out / "report.json").read_text())
+    assert report["lpv"]["params"] == ["q1", "q2"]
+    assert report["choice"]["chosen"][0] == 0 and report["choice"]["chosen"][-1] == 2
+    rows = report["cfnn"]
+    assert [r["m"] for r in rows] == [1]
+    assert rows[0]["train_loss"] > 0 and rows[0]["pca_val_loss"] > 0
+    found = report["findings"]
+    assert set(found) == {"i_training_loss_grows_as_m_shrinks", "ii_error_bound_shrinks_as_m_grows",
+                          "iii_falsification_beats_monte_carlo", "iv_gamma_with_error_at_least_without",
+                          "v_sandwich_falsified_gain_below_gamma"}
+    assert all(item["holds"] in (True, False, None) for item in found.values())
+    # (iii) is what the table's numbers say, m by m.
+    per_m = found["iii_falsification_beats_monte_carlo"]["per_m"]
+    assert found["iii_falsification_beats_monte_carlo"]["holds"] == all(
+        v["falsification"] >= v["monte_carlo"] * (1 - 1e-6) for v in per_m.values())
+    for m in map(str, report["choice"]["chosen"]):
+        e = report["error_gain"][m]
+        assert e["agent_simulations"] == e["mc_simulations"] == 6
+        assert e["agent_bound"] == max(e["agent_curve"])
+    for name in ("report.md", "falsification.png", "gamma.png", "coverage.png", "cfnn_loss.png"):
+        assert (out / name).stat().st_size > 0
+    assert "stage pnlss: done" in (out / "study.log").read_text()
+
+
+def test_linear_gamma_is_the_hinf_norm(quick_run):
+    """m = 0 without Delta_E: the IQC gamma of an LTI system is its H-infinity norm (computed apart)."""
+    _, _, results = quick_run
+    small = two_masses()
+    lin = linearize(small.system, small.x0, small.u0).discretize(results["dt"])
+    norm, _ = hinf_norm(lin)
+    entry = results["iqc"]["0-nominal"]
+    assert entry["verified"]
+    assert norm * (1 - 1e-6) <= entry["gamma"] <= norm * 1.002
+
+
+def test_second_run_is_served_from_the_cache(quick_run, tmp_path):
+    config, out, results = quick_run
+    copy = tmp_path / "again"
+    shutil.copytree(out, copy)
+    again = Study(config, copy, small=two_masses()).run()
+    assert all(s["from_cache"] for s in again["stages"].values())
+    assert again["stages"].keys() == results["stages"].keys()
+    assert again["iqc"]["2-error"]["gamma"] == results["iqc"]["2-error"]["gamma"]
+
+
+def test_corrupt_stage_is_recomputed(quick_run, tmp_path, caplog):
+    config, out, results = quick_run
+    copy = tmp_path / "corrupt"
+    shutil.copytree(out, copy)
+    key = results["stages"]["coverage"]["key"]
+    path = copy / "cache" / f"coverage-{key}.pkl"
+    path.write_bytes(path.read_bytes()[:-20] + b"garbage")
+    with caplog.at_level(logging.WARNING, logger="lftgym.pipeline"):
+        again = Study(config, copy, small=two_masses()).run()
+    assert "corrupt" in caplog.text and "coverage" in caplog.text
+    assert not again["stages"]["coverage"]["from_cache"]
+    # Same settings, same key: the stages downstream are still served from the cache.
+    assert again["stages"]["coverage"]["key"] == key
+    assert again["stages"]["selection"]["from_cache"]
+    assert again["coverage"]["spreads"] == results["coverage"]["spreads"]
+
+
+def test_unknown_key_and_wrong_type_name_the_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[pnlss]\ndegre = 3\n")
+    with pytest.raises(ConfigError, match="degre"):
+        load_config(bad)
+    bad.write_text('[pnlss]\nsamples = "many"\n')
+    with pytest.raises(ConfigError, match="pnlss.samples"):
+        load_config(bad)
+    bad.write_text('[system]\nname = "rocket"\n')
+    with pytest.raises(ConfigError, match="system.name"):
+        load_config(bad)
+    assert main(["--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_unwritable_out_is_a_clear_error(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert main(["--quick", "--system", "pendulum", "--out", str(blocker / "sub")]) == 2
+    assert "cannot write" in capsys.readouterr().err
+
+
+def test_print_config_is_valid_toml_with_the_quick_preset(capsys):
+    assert main(["--print-config", "--quick", "--system", "duffing"]) == 0
+    printed = tomllib.loads(capsys.readouterr().out)
+    assert printed["system"]["name"] == "duffing"
+    assert printed["pnlss"]["samples"] == load_config(quick=True).pnlss.samples != load_config().pnlss.samples
+
+
+def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path):
+    config, out, results = quick_run
+    copy = tmp_path / "failing"
+    shutil.copytree(out, copy)
+    bad = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "solver": "NO-SUCH-SOLVER"}})
+    again = Study(bad, copy, small=two_masses()).run()
+    entry = again["iqc"]["0-nominal"]
+    assert entry["status"] == "failed" and entry["gamma"] is None
+    assert "iqc-m0-nominal" in entry["message"] and "NO-SUCH-SOLVER" in entry["message"]
+    assert "iqc-m0-nominal" not in again["stages"]            # not stored: a rerun tries again
+    assert again["stages"]["error-m0"]["from_cache"]           # upstream stages untouched
+    write_report(again, bad, copy)
+    report = json.loads((copy / "report.json").read_text())
+    assert report["findings"]["iv_gamma_with_error_at_least_without"]["gamma"]["0"]["status_without"] == "failed"
