@@ -35,6 +35,13 @@ def check_budget(budget) -> int:
     return int(budget)
 
 
+def check_int(value, name: str, minimum: int) -> int:
+    """Return ``value`` as an int, raising :class:`ConfigError` unless it is an integer >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def _jsonable(value):
     """Convert numpy scalars and arrays (also nested in dicts and lists) to plain JSON types."""
     if isinstance(value, dict):
@@ -294,7 +301,6 @@ class Agent(ABC):
             Seed of the agent's randomness; the same seed replays the same result.
         """
         budget = check_budget(budget)
-        env_dims(env)
         result = FalsificationResult(agent=self.name, seed=seed, budget=budget,
                                      settings=self.settings())
         evaluator = CountingEvaluator(env, result)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import NAMES, make
+from agents._cli import run_cli
 from agents.problems import PROBLEMS, problem
 from lftgym.errors import ConfigError
 
@@ -104,13 +105,19 @@ def run_problem(prob, env, agent_specs: list[str], seeds: list[int], budget: int
             "best_known": best_known, "threshold": threshold_fraction * best_known, "runs": runs}
 
 
+def _runs_by_label(block: dict) -> dict[str, list[dict]]:
+    """The runs of a problem block grouped by agent label, labels in first-run order."""
+    groups: dict[str, list[dict]] = {}
+    for r in block["runs"]:
+        groups.setdefault(r["agent"], []).append(r)
+    return groups
+
+
 def summarise(block: dict) -> list[dict]:
     """One summary row per agent label of a problem block."""
     known, thr = block["best_known"], block["threshold"]
     rows = []
-    labels = list(dict.fromkeys(r["agent"] for r in block["runs"]))
-    for label in labels:
-        runs = [r for r in block["runs"] if r["agent"] == label]
+    for label, runs in _runs_by_label(block).items():
         frac = np.array([r["best"] / known for r in runs])
         curves = [np.asarray(r["curve"]) for r in runs]
         rows.append({
@@ -156,8 +163,7 @@ def plot_curves(block: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     colours = plt.get_cmap("tab20").colors
-    for i, label in enumerate(dict.fromkeys(r["agent"] for r in block["runs"])):
-        runs = [r for r in block["runs"] if r["agent"] == label]
+    for i, (label, runs) in enumerate(_runs_by_label(block).items()):
         n = runs[0]["budget"]
         c = np.array([np.pad(r["curve"], (0, n - len(r["curve"])), mode="edge") for r in runs])
         c = c / block["best_known"]
@@ -201,9 +207,11 @@ def available_agents(specs: list[str], log=print) -> list[str]:
     for spec in specs:
         name, _ = parse_agent(spec)
         if name.startswith("psy-"):
+            from agents.psytaliro import _import_staliro
+
             try:
-                import staliro  # noqa: F401
-            except ImportError:
+                _import_staliro()
+            except ConfigError:
                 log(f"skipping {spec}: PSY-TaLiRo is not installed (pip install 'lftgym[psytaliro]')")
                 continue
         keep.append(spec)
@@ -265,7 +273,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except ConfigError as exc:
-        sys.exit(f"error: {exc}")
+    run_cli(main)

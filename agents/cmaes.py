@@ -23,7 +23,7 @@ import optuna
 from optuna.distributions import FloatDistribution
 from optuna.trial import TrialState
 
-from agents.base import Agent, CountingEvaluator
+from agents.base import Agent, CountingEvaluator, check_int
 from lftgym.errors import ConfigError
 
 _ATTR_WAIT_S = 30.0
@@ -128,17 +128,15 @@ class CmaEs(Agent):
                  restarts: bool = True, inc_popsize: int = 2, tol_fun: float = 1e-10,
                  tol_x: float = 1e-8, patience: int | None = None, storage: str | None = None,
                  study_name: str = "cmaes", separable: bool = False) -> None:
-        if popsize is not None and (not isinstance(popsize, (int, np.integer)) or popsize < 2):
-            raise ConfigError(f"popsize must be an integer >= 2, got {popsize!r}")
+        if popsize is not None:
+            check_int(popsize, "popsize", 2)
         if sigma0 is not None and not sigma0 > 0:
             raise ConfigError(f"sigma0 must be positive, got {sigma0!r}")
-        if not isinstance(inc_popsize, (int, np.integer)) or inc_popsize < 1:
-            raise ConfigError(f"inc_popsize must be an integer >= 1, got {inc_popsize!r}")
         self.popsize = popsize
         self.sigma0 = sigma0
         self.x0 = None if x0 is None else [float(v) for v in np.ravel(x0)]
         self.restarts = bool(restarts)
-        self.inc_popsize = int(inc_popsize)
+        self.inc_popsize = check_int(inc_popsize, "inc_popsize", 1)
         self.tol_fun = float(tol_fun)
         self.tol_x = float(tol_x)
         self.patience = patience

@@ -11,14 +11,8 @@ import warnings
 import numpy as np
 from scipy.stats import qmc
 
-from agents.base import Agent, CountingEvaluator
+from agents.base import Agent, CountingEvaluator, check_int
 from lftgym.errors import ConfigError
-
-
-def _check_batch(batch_size) -> int:
-    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-        raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-    return int(batch_size)
 
 
 class MonteCarlo(Agent):
@@ -33,7 +27,7 @@ class MonteCarlo(Agent):
     name = "monte-carlo"
 
     def __init__(self, *, batch_size: int = 256) -> None:
-        self.batch_size = _check_batch(batch_size)
+        self.batch_size = check_int(batch_size, "batch_size", 1)
 
     def _samples(self, dim: int, seed: int | None):
         rng = np.random.default_rng(seed)

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from importlib import import_module
 
 import numpy as np
+from scipy.linalg import block_diag
 
 from lftgym.errors import ConfigError
 from lftgym.statespace import zoh
@@ -49,11 +50,8 @@ class Problem:
 
 def _modes(freqs, damping, rng, n_in: int, n_out: int, dt: float):
     """A discrete (A, B, C, D) with second-order modes ``s^2 + 2 z w s + w^2`` (ZOH at ``dt``)."""
-    blocks = [np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) for w, z in zip(freqs, damping)]
-    n = 2 * len(blocks)
-    A = np.zeros((n, n))
-    for i, blk in enumerate(blocks):
-        A[2 * i:2 * i + 2, 2 * i:2 * i + 2] = blk
+    A = block_diag(*(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) for w, z in zip(freqs, damping)))
+    n = A.shape[0]
     B = rng.standard_normal((n, n_in))
     C = rng.standard_normal((n_out, n))
     Ad, Bd = zoh(A, B, dt)

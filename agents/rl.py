@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from agents.base import Agent, BudgetExceeded, CountingEvaluator, _strip_params, env_dims
+from agents.base import Agent, BudgetExceeded, CountingEvaluator, _strip_params, check_int, env_dims
 from lftgym.envs.base import FalsificationEnv
 from lftgym.errors import ConfigError
 
@@ -122,9 +122,8 @@ class RLAgent(Agent):
         algorithm_class(algo)
         if not 0 <= train_fraction < 1:
             raise ConfigError(f"train_fraction must be in [0, 1), got {train_fraction}")
-        if train_episodes is not None and (not isinstance(train_episodes, (int, np.integer))
-                                           or train_episodes < 0):
-            raise ConfigError(f"train_episodes must be an integer >= 0, got {train_episodes!r}")
+        if train_episodes is not None:
+            check_int(train_episodes, "train_episodes", 0)
         self.algo = algo
         self.train_fraction = float(train_fraction)
         self.train_episodes = train_episodes
@@ -157,10 +156,10 @@ class RLAgent(Agent):
         kwargs.update(self.algo_kwargs)
         return kwargs
 
-    def _make_model(self, env: gym.Env, n_train: int, seed: int | None):
+    def _make_model(self, env: gym.Env, n_train: int, n_segments: int, seed: int | None):
         cls = algorithm_class(self.algo)
         policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
-        kwargs = self._kwargs(n_train, env_dims(env)[1])
+        kwargs = self._kwargs(n_train, n_segments)
         return cls(policy, env, seed=seed, device=self.device, verbose=0, **kwargs)
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
@@ -176,7 +175,7 @@ class RLAgent(Agent):
                 return result.n_training_simulations < n_train
 
         train_env = CountingEnv(env, evaluator, phase="training")
-        self.model_ = model = self._make_model(train_env, max(n_train, 1), seed)
+        self.model_ = model = self._make_model(train_env, max(n_train, 1), n_segments, seed)
         if n_train > 0:
             # the callback stops after exactly n_train episodes; total_timesteps only bounds it
             model.learn(total_timesteps=4 * n_train * n_segments + 4096,

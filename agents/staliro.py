@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.base import Agent, CountingEvaluator
+from agents.base import Agent, CountingEvaluator, check_int
 from agents.stl import Atom, Specification, as_specification
 from lftgym.errors import ConfigError
 
@@ -109,11 +109,9 @@ class SimulatedAnnealing(_StaliroAgent):
                  batch_size: int = 1, t0: float = 0.1, cooling: float = 0.98, step: float = 0.5,
                  target_acceptance: float = 0.4) -> None:
         super().__init__(spec=spec, threshold=threshold, stop_on_falsification=stop_on_falsification)
-        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        self.batch_size = check_int(batch_size, "batch_size", 1)
         if not (0 < cooling <= 1 and 0 < step <= 1 and 0 < target_acceptance < 1 and t0 > 0):
             raise ConfigError("need 0 < cooling <= 1, 0 < step <= 1, 0 < target_acceptance < 1, t0 > 0")
-        self.batch_size = int(batch_size)
         self.t0, self.cooling, self.step = float(t0), float(cooling), float(step)
         self.target_acceptance = float(target_acceptance)
 
@@ -162,11 +160,9 @@ class CrossEntropy(_StaliroAgent):
                  population: int = 40, elite_fraction: float = 0.2, smoothing: float = 0.7,
                  sigma0: float = 0.7) -> None:
         super().__init__(spec=spec, threshold=threshold, stop_on_falsification=stop_on_falsification)
-        if not isinstance(population, (int, np.integer)) or population < 2:
-            raise ConfigError(f"population must be an integer >= 2, got {population!r}")
+        self.population = check_int(population, "population", 2)
         if not (0 < elite_fraction < 1 and 0 < smoothing <= 1 and sigma0 > 0):
             raise ConfigError("need 0 < elite_fraction < 1, 0 < smoothing <= 1 and sigma0 > 0")
-        self.population = int(population)
         self.elite_fraction = float(elite_fraction)
         self.smoothing = float(smoothing)
         self.sigma0 = float(sigma0)

@@ -207,22 +207,22 @@ def _expect(tokens, tok, text):
     return tokens[1:]
 
 
+def _parse_junction(tokens, text, op, cls, parse_arg):
+    """``arg (op arg)*`` read with ``parse_arg``: the lone arg, or ``cls`` of all of them."""
+    arg, tokens = parse_arg(tokens, text)
+    args = [arg]
+    while tokens and tokens[0] == ("op", op):
+        arg, tokens = parse_arg(tokens[1:], text)
+        args.append(arg)
+    return (args[0] if len(args) == 1 else cls(tuple(args))), tokens
+
+
 def _parse_or(tokens, text):
-    left, tokens = _parse_and(tokens, text)
-    args = [left]
-    while tokens and tokens[0] == ("op", "|"):
-        right, tokens = _parse_and(tokens[1:], text)
-        args.append(right)
-    return (args[0] if len(args) == 1 else Or(tuple(args))), tokens
+    return _parse_junction(tokens, text, "|", Or, _parse_and)
 
 
 def _parse_and(tokens, text):
-    left, tokens = _parse_unary(tokens, text)
-    args = [left]
-    while tokens and tokens[0] == ("op", "&"):
-        right, tokens = _parse_unary(tokens[1:], text)
-        args.append(right)
-    return (args[0] if len(args) == 1 else And(tuple(args))), tokens
+    return _parse_junction(tokens, text, "&", And, _parse_unary)
 
 
 def _parse_unary(tokens, text):

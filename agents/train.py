@@ -22,19 +22,16 @@ import argparse
 import csv
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from lftgym.errors import ConfigError
+from agents._cli import add_env_arguments, env_from_args, run_cli
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__.split("\n")[0])
-    parser.add_argument("--env", default="lti-8",
-                        help="problem name, Gymnasium id or module:callable (default lti-8)")
-    parser.add_argument("--env-kwargs", default="{}", help="JSON keyword arguments of the env")
+    add_env_arguments(parser, "lti-8")
     parser.add_argument("--algo", default="ppo", choices=("ppo", "sac", "td3"))
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--episodes", type=int, help="training episodes (simulations)")
@@ -66,11 +63,9 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     from agents.base import env_dims
-    from agents.problems import make_env
     from agents.rl import RLAgent
 
-    env_kwargs = json.loads(args.env_kwargs)
-    env = make_env(args.env, **env_kwargs)
+    env, env_kwargs = env_from_args(args)
     n_segments = env_dims(env)[1]
     episodes = args.episodes if args.episodes is not None else math.ceil(args.timesteps / n_segments)
     agent = RLAgent(algo=args.algo, train_episodes=episodes,
@@ -117,7 +112,4 @@ def _plot(obj: np.ndarray, best: np.ndarray, path: Path, title: str) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except ConfigError as exc:
-        sys.exit(f"error: {exc}")
+    run_cli(main)

@@ -14,19 +14,17 @@ Each worker writes ``worker-<i>.json`` (its :class:`~agents.base.FalsificationRe
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import sys
 from pathlib import Path
 
-from lftgym.errors import ConfigError
+from agents._cli import add_env_arguments, env_from_args, run_cli
 
 
 def _worker(index: int, args: argparse.Namespace) -> None:
     from agents.cmaes import CmaEs
-    from agents.problems import make_env
 
-    env = make_env(args.env, **json.loads(args.env_kwargs))
+    env, _ = env_from_args(args)
     agent = CmaEs(storage=args.storage, study_name=args.study, popsize=args.popsize,
                   restarts=not args.no_restarts)
     result = agent.run(env, args.budget, seed=args.seed + index)
@@ -39,9 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="journal:///path.log, sqlite:///path.db or an RDB URL")
     parser.add_argument("--study", required=True, help="study name (shared by the workers)")
     parser.add_argument("--workers", type=int, default=2, help="number of local worker processes")
-    parser.add_argument("--env", default="lti-20",
-                        help="problem name, Gymnasium id or module:callable (default lti-20)")
-    parser.add_argument("--env-kwargs", default="{}", help="JSON keyword arguments of the env")
+    add_env_arguments(parser, "lti-20")
     parser.add_argument("--budget", type=int, default=200, help="simulations per worker")
     parser.add_argument("--seed", type=int, default=0, help="worker i uses seed + i")
     parser.add_argument("--popsize", type=int, default=None, help="CMA-ES population")
@@ -87,7 +83,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except ConfigError as exc:
-        sys.exit(f"error: {exc}")
+    run_cli(main)

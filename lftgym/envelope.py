@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from scipy.stats import qmc
 
 from lftgym._checks import as_finite_array
 from lftgym.errors import EnvelopeError
@@ -120,6 +119,8 @@ class Envelope:
         """``n`` Halton points in the box (scrambled and seeded by default), shape ``(n, dim)``."""
         if int(n) < 1:
             raise EnvelopeError(f"the number of samples must be at least 1, got {n}")
+        from scipy.stats import qmc     # here, not at import: scipy.stats takes ~1 s to import
+
         unit = qmc.Halton(d=self.dim, scramble=scramble, seed=seed).random(int(n))
         return self.lower + unit * self.width
 

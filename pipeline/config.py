@@ -18,7 +18,6 @@ Unknown keys and wrong types raise :class:`lftgym.errors.ConfigError` naming the
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -213,8 +212,9 @@ def load_config(path: str | Path | None = None, *, quick: bool = False,
     """The defaults, then :data:`QUICK` (with ``quick``), then the TOML file, then ``overrides``."""
     config = settings.merge(StudyConfig(), QUICK) if quick else StudyConfig()
     if path is not None:
-        settings.load(StudyConfig, path)          # validates the file: errors name the key
-        config = settings.merge(config, tomllib.loads(Path(path).read_text()))
+        data = settings.read_toml(path)
+        settings.from_mapping(StudyConfig, data)  # validates the file: errors name the key
+        config = settings.merge(config, data)
     config = settings.merge(config, overrides or {})
     if config.system.name not in SYSTEMS:
         raise ConfigError(f"system.name must be one of {SYSTEMS}, got {config.system.name!r}")

@@ -100,7 +100,8 @@ def block_lower_bounds(lpv: PolyLPV, *, n_points: int = 3, seed: int = 0, rtol: 
         best = 0
         for _ in range(n_points if d else 0):
             rho = rng.uniform(-1.0, 1.0, lpv.n_params)
-            others = np.prod(np.delete(rho, i) ** np.delete(exps, i, axis=1), axis=1)
+            rho[i] = 1.0                                # each term's factors in the other parameters
+            others = lpv.monomials(rho)
             n_k = [np.einsum("t,trc->rc", others * (exps[:, i] == k), coefs) for k in range(d + 1)]
             zero = np.zeros_like(n_k[0])
             hankel = np.block([[n_k[j + k + 1] if j + k + 1 <= d else zero for k in range(d)]
@@ -319,7 +320,7 @@ def realize(lpv: PolyLPV, *, rtol: float = 1e-10, letter_orders="auto", local_pa
         s = as_finite_array(param_scale, "param_scale", ndim=1)
         if s.shape != (l,) or np.any(s <= 0):
             raise ConfigError(f"param_scale must hold {l} positive numbers, got {param_scale!r}")
-        scaled = lpv.coefficients * np.prod(s ** lpv.exponents, axis=1)[:, None, None]
+        scaled = lpv.coefficients * lpv.monomials(s)[:, None, None]
         work = PolyLPV(lpv.param_names, dict(zip(map(tuple, lpv.exponents), scaled)), lpv.nx, lpv.nu)
     terms, scale = _terms(work, rtol)
 

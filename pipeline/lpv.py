@@ -22,6 +22,7 @@ order of the remaining variables.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -198,7 +199,7 @@ class LPVFactorization:
             rest = [names[i] for i in present if i not in indep]
             tail = [v for v in names if v not in head and v not in rest]
             if self.search == "exhaustive":
-                n_orders = int(np.prod(np.arange(1, len(rest) + 1)))
+                n_orders = math.factorial(len(rest))
                 if n_orders > MAX_EXHAUSTIVE:
                     raise ConfigError(f"exhaustive search would try {n_orders} orders of {rest}; "
                                       "use search='greedy' or give the order")

@@ -18,12 +18,10 @@ import time
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np
-
 from lftgym.systems import small
 from lftgym.systems.uas import eom, trim
 from lftgym.systems.uas.envelope import default_envelope
-from pipeline.lft import block_lower_bounds, naive_size, realize
+from pipeline.lft import block_lower_bounds, naive_size, realize, verify
 from pipeline.lpv import LPVFactorization
 from pipeline.pnlss import PNLSS
 
@@ -99,10 +97,8 @@ def main(argv: list[str] | None = None) -> None:
               f"{': the realisation is minimal' if bounds == lft.block_sizes else ''}")
         print(f"  Delta size {lft.size} x {lft.size} (naive: {naive_size(fact.lpv_)} with a rank "
               f"factor per term, {naive_size(fact.lpv_, by='entry')} with one per scalar entry)")
-        rho = np.random.default_rng(0).uniform(-1, 1, (16, fact.lpv_.n_params))
-        err = np.linalg.norm(lft.matrices(rho) - fact.lpv_.matrices(rho), axis=(1, 2))
         print(f"  LFT vs LPV max relative error at 16 random rho: "
-              f"{np.max(err / np.linalg.norm(fact.lpv_.matrices(rho), axis=(1, 2))):.2e}")
+              f"{verify(fact.lpv_, lft, n_points=16, seed=0):.2e}")
     print("\ntimings (s):")
     for stage, seconds in out["timings"].items():
         print(f"  {stage:>28}: {seconds:8.3f}")

@@ -165,6 +165,14 @@ def _plots(res: dict, out: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     made = []
+
+    def save(fig, name: str, *, dpi: int = 100, tight: bool = True) -> None:
+        if tight:
+            fig.tight_layout()
+        fig.savefig(out / name, dpi=dpi)
+        plt.close(fig)
+        made.append(name)
+
     if res["cfnn"]:
         rows = sorted(res["cfnn"], key=lambda r: r["m"])
         m = [r["m"] for r in rows]
@@ -173,10 +181,7 @@ def _plots(res: dict, out: Path) -> list[str]:
             ax.semilogy(m, [r[key] for r in rows], "o-", label=label)
         ax.set(xlabel="m", ylabel="loss (eq. 13)", title="CFNN loss against m")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "cfnn_loss.png", dpi=100)
-        plt.close(fig)
-        made.append("cfnn_loss.png")
+        save(fig, "cfnn_loss.png")
     if res["error_gain"]:
         fig, ax = plt.subplots(figsize=(6, 4))
         for i, (m, e) in enumerate(sorted(res["error_gain"].items())):
@@ -187,10 +192,7 @@ def _plots(res: dict, out: Path) -> list[str]:
                         label=f"m={m} Monte Carlo")
         ax.set(xlabel="simulations", ylabel="best ||dy|| / ||d||", title="Falsification of Delta_E")
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / "falsification.png", dpi=100)
-        plt.close(fig)
-        made.append("falsification.png")
+        save(fig, "falsification.png")
     unit = np.asarray(res["coverage"]["unit_samples"])
     names = res["coverage"]["variables"]
     if unit.size:
@@ -214,9 +216,7 @@ def _plots(res: dict, out: Path) -> list[str]:
                 if j == 0:
                     ax.set_ylabel(names[i], fontsize=7)
         fig.suptitle("Selected coverage samples (normalised envelope)", fontsize=9)
-        fig.savefig(out / "coverage.png", dpi=90)
-        plt.close(fig)
-        made.append("coverage.png")
+        save(fig, "coverage.png", dpi=90, tight=False)
     ms = sorted(res["error_gain"])
     if ms:
         fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -226,10 +226,7 @@ def _plots(res: dict, out: Path) -> list[str]:
         ax.axhline(res["sandwich"]["gain"], color="k", ls=":", label="falsified nonlinear gain")
         ax.set(xlabel="m", ylabel="gamma", title="IQC gamma against m")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "gamma.png", dpi=100)
-        plt.close(fig)
-        made.append("gamma.png")
+        save(fig, "gamma.png")
     return made
 
 

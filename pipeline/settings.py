@@ -76,16 +76,19 @@ def from_mapping(cls: type[T], data: dict[str, Any], *, prefix: str = "") -> T:
     return cls(**values)
 
 
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML file; a missing or malformed file raises ConfigError."""
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file {path} does not exist") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+
+
 def load(cls: type[T], path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> T:
     """Defaults of ``cls``, updated by a TOML file and then by ``overrides`` (same nesting)."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file {path} does not exist") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    data: dict[str, Any] = {} if path is None else read_toml(path)
     config = from_mapping(cls, data)
     return merge(config, overrides or {})
 

@@ -32,6 +32,7 @@ from pipeline.cache import StageCache
 from pipeline.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.config import StudyConfig
 from pipeline.coverage_data import select_runs
+from pipeline.report import _beta
 
 log = logging.getLogger("lftgym.pipeline")
 
@@ -203,7 +204,7 @@ class Study:
         iqc_settings = {**case_key, **{k: v for k, v in asdict(cfg.iqc).items() if k != "ms"}}
         analysed = [m for m in chosen if cfg.iqc.ms is None or m in cfg.iqc.ms]
         for m in analysed:
-            beta = max(errors[m]["agent_bound"], errors[m].get("mc_bound") or 0.0)
+            beta = _beta(errors[m])                # the larger of the agent and MC bounds
             for label, with_error in (("nominal", False), ("error", True)):
                 try:
                     iqc[(m, label)], _ = self._stage(

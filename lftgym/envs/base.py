@@ -175,12 +175,11 @@ class Rollout:
 
     def _advance_rows(self, rows: np.ndarray, k: int, actions: np.ndarray) -> np.ndarray:
         env, n = self.env, rows.size
-        points = env.signals.control_points(actions)
         if k == 0:
-            self.first[rows] = points[:, :, 0]
-        points = env.signals.hold_constants(points, self.first[rows])
-        previous = env.signals.start_values(points) if k == 0 else self.previous[rows]
-        values = env.signals.segment(points, previous)
+            values, first, last = env.signals.segment_from_actions(actions)
+            self.first[rows] = first
+        else:
+            values, _, last = env.signals.segment_from_actions(actions, self.first[rows], self.previous[rows])
         whole = n == self.batch
         state = self.state if whole else tree_take(self.state, rows, self.batch)
         with np.errstate(all="ignore"):
@@ -209,7 +208,7 @@ class Rollout:
             keep = result.keep & ok[:, None]       # a diverged segment hands back no samples
             for j in range(n):
                 self.samples[rows[j]].append({key: v[j][keep[j]] for key, v in result.samples.items()})
-        self.previous[rows] = points[:, :, -1]
+        self.previous[rows] = last
         if bad.any():       # a diverged row restarts from a clean state, so that no NaN spreads
             state = tree_put(state, np.flatnonzero(bad), env._initial(int(bad.sum())), n)
         self.state = state if whole else tree_put(self.state, rows, state, self.batch)
@@ -355,14 +354,11 @@ class FalsificationEnv(gym.Env[np.ndarray, np.ndarray], ABC):
     def signal_history(self, params) -> np.ndarray:
         """The searched signals' samples over the horizon, shape (batch, horizon, n_signals)."""
         p = np.atleast_2d(np.asarray(params, dtype=float))
-        chunks, previous, first = [], None, None
+        chunks, first, previous = [], None, None
         for k in range(self.n_segments):
-            points = self.signals.control_points(p[:, k * self.action_dim:(k + 1) * self.action_dim])
-            first = points[:, :, 0] if first is None else first
-            points = self.signals.hold_constants(points, first)
-            previous = self.signals.start_values(points) if previous is None else previous
-            chunks.append(self.signals.segment(points, previous))
-            previous = points[:, :, -1]
+            values, first, previous = self.signals.segment_from_actions(
+                p[:, k * self.action_dim:(k + 1) * self.action_dim], first, previous)
+            chunks.append(values)
         return np.concatenate(chunks, axis=1)
 
     # ---- gymnasium API --------------------------------------------------------------------

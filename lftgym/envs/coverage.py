@@ -7,8 +7,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from lftgym.envs.base import FalsificationEnv, SegmentResult
-from lftgym.envs.pairs import (UAS_BOUNDS, UAS_SIGNALS, uas_absolute, uas_default_envelope,
-                               uas_envelope_columns)
+from lftgym.envs.pairs import (UAS_BOUNDS, UAS_SIGNALS, uas_absolute, uas_advance, uas_default_envelope,
+                               uas_draw_noise, uas_envelope_columns)
 from lftgym.envs.signals import SignalSet
 from lftgym.errors import ConfigError
 
@@ -84,11 +84,12 @@ class Coverage(FalsificationEnv):
         if not 0.0 <= initial_fraction <= 1.0:
             raise ConfigError(f"initial_fraction must lie in [0, 1], got {initial_fraction}")
         trim = self.loop.trim.x
+        bounds = self.envelope.bounds()
         defaults = {}
         for name in initial_states:
             i = STATE_NAMES.index(name)
-            if name in self.envelope.names:      # a fraction of the envelope, about trim
-                lo, hi = self.envelope.bounds()[name]
+            if name in bounds:                   # a fraction of the envelope, about trim
+                lo, hi = bounds[name]
                 defaults[f"x0_{name}"] = (initial_fraction * (lo - trim[i]), initial_fraction * (hi - trim[i]))
             else:
                 defaults[f"x0_{name}"] = (-initial_fraction, initial_fraction)
@@ -105,12 +106,15 @@ class Coverage(FalsificationEnv):
         x_cols = self._cols[self._states]
         self._weights = 1.0 / np.maximum(self.envelope.width[self._states], 1e-12) ** 2
         self._x_cols = x_cols
+        # observation: the envelope's state variables mapped onto [-1, 1] (fixed per env)
+        self._obs_trim = trim[x_cols]
+        self._obs_center = self.envelope.center[self._states]
+        self._obs_half = np.maximum(0.5 * self.envelope.width[self._states], 1e-12)
         super().__init__(signals=signal_set, n_segments=n_segments, obs_state_dim=x_cols.size,
                          n_norms=2, noise_seed=noise_seed, collect_samples=True)
 
     def _draw_noise(self, rng):
-        return {"turbulence": rng.standard_normal((self.horizon, 3)),
-                "sensor": rng.standard_normal((self.horizon, self.loop.n_meas))}
+        return uas_draw_noise(rng, self.horizon, self.loop.n_meas)
 
     def _initial(self, batch):
         return self.loop.initial_state(batch)
@@ -120,21 +124,16 @@ class Coverage(FalsificationEnv):
         return np.zeros(values.shape[:2]) if col is None else values[:, :, col]
 
     def _advance(self, state, values, segment, noise):
-        import dataclasses
         batch, steps = values.shape[:2]
-        start = segment * self.segment_steps
         if segment == 0:
             x0 = np.zeros((batch, 12))
             for j, i in self._x0_cols:
                 x0[:, i] = values[:, 0, j]
             state = self.loop.initial_state(batch, x0)
         wind = np.stack([self._signal(values, n)[:, 0] for n in ("wind_n", "wind_e", "wind_d")], axis=1)
-        window = slice(start, start + steps)
-        state, seg = self.loop.advance(
-            dataclasses.replace(state, step=start), steps=steps, fpa=self._signal(values, "fpa"),
-            heading=self._signal(values, "heading"), steady_wind=wind,
-            turbulence_noise=np.broadcast_to(noise["turbulence"][window], (batch, steps, 3)),
-            sensor_noise=np.broadcast_to(noise["sensor"][window], (batch, steps, self.loop.n_meas)))
+        state, seg = uas_advance(self.loop, state, segment * self.segment_steps, steps,
+                                 fpa=self._signal(values, "fpa"), heading=self._signal(values, "heading"),
+                                 steady_wind=wind, noise=noise)
         z = uas_absolute(self.loop, seg.x_bar, seg.u_bar, self._cols)
         inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
         spread = np.sum(seg.x_bar[:, :, self._x_cols] ** 2 * self._weights, axis=2)
@@ -150,9 +149,7 @@ class Coverage(FalsificationEnv):
                                        "fraction_inside": fraction}
 
     def _observe_state(self, state):
-        trim = self.loop.trim.x[self._x_cols]
-        center = self.envelope.center[self._states]
-        half = np.maximum(0.5 * self.envelope.width[self._states], 1e-12)
+        trim, center, half = self._obs_trim, self._obs_center, self._obs_half
         return (state.x_bar[:, self._x_cols] + trim - center) / half
 
     def _norm_features(self, sums, batch):

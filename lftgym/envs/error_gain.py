@@ -7,9 +7,10 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from lftgym.envs.base import FalsificationEnv, SegmentResult
-from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair
+from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair, UASPair
 from lftgym.envs.signals import SignalSet
 from lftgym.errors import ConfigError
+from lftgym.systems import small
 
 #: below this input energy the ratio is reported as 0 (no input has entered yet)
 MIN_INPUT_ENERGY = 1e-300
@@ -26,7 +27,6 @@ def make_pair(pair: str | ErrorPair, **kwargs) -> ErrorPair:
             raise ConfigError("pair='lti' needs reference=(A, B, C, D) and model=(A, B, C, D)")
         return LTIPair(kwargs.pop("reference"), kwargs.pop("model"), **kwargs)
     if pair == "small":
-        from lftgym.systems import small
         system = kwargs.pop("system", "pendulum")
         if isinstance(system, str):
             makers = {"pendulum": small.pendulum, "duffing": small.duffing, "academic": small.academic}
@@ -35,7 +35,6 @@ def make_pair(pair: str | ErrorPair, **kwargs) -> ErrorPair:
             system = makers[system]()
         return SmallSystemPair(system, **kwargs)
     if pair == "uas":
-        from lftgym.envs.pairs import UASPair
         return UASPair(**kwargs)
     raise ConfigError(f"unknown pair {pair!r}; use 'uas', 'lti', 'small' or an ErrorPair")
 

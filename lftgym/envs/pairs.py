@@ -18,6 +18,7 @@ loop; the UAS case study is imported only when one is built).
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -213,8 +214,9 @@ class SmallSystemPair(ErrorPair):
         self.y0 = np.asarray(sys_.h(self.x0, self.u0), float)
         env = system.envelope
         self.signal_names = sys_.input_names
-        self.default_bounds = {n: (lo - u0, hi - u0) for n, u0, (lo, hi) in
-                               zip(sys_.input_names, self.u0, (env.bounds()[n] for n in sys_.input_names))}
+        bounds = env.bounds()
+        self.default_bounds = {n: (bounds[n][0] - u0, bounds[n][1] - u0)
+                               for n, u0 in zip(sys_.input_names, self.u0)}
         self.compare_state = False
         if isinstance(model, str):
             if model != "linear":
@@ -294,6 +296,21 @@ def uas_absolute(loop, x_bar: np.ndarray, u_bar: np.ndarray, cols: np.ndarray) -
     return z[..., cols]
 
 
+def uas_draw_noise(rng: np.random.Generator, horizon: int, n_meas: int) -> dict[str, np.ndarray]:
+    """Standard normal turbulence (horizon, 3) and sensor noise (horizon, n_meas) of one run."""
+    return {"turbulence": rng.standard_normal((horizon, 3)),
+            "sensor": rng.standard_normal((horizon, n_meas))}
+
+
+def uas_advance(loop, state, start: int, steps: int, *, fpa, heading, steady_wind, noise):
+    """``loop.advance`` over samples ``start .. start + steps`` with the run's common noise."""
+    batch, window = state.batch, slice(start, start + steps)
+    return loop.advance(dataclasses.replace(state, step=start), steps=steps, fpa=fpa, heading=heading,
+                        steady_wind=steady_wind,
+                        turbulence_noise=np.broadcast_to(noise["turbulence"][window], (batch, steps, 3)),
+                        sensor_noise=np.broadcast_to(noise["sensor"][window], (batch, steps, loop.n_meas)))
+
+
 def uas_default_envelope():
     """The case study's envelope H (:func:`lftgym.systems.uas.default_envelope`)."""
     from lftgym.systems.uas.envelope import default_envelope
@@ -365,22 +382,15 @@ class UASPair(ErrorPair):
         self.obs_dim = 2 * int(self._states.sum())
 
     def draw_noise(self, rng, horizon):
-        return {"turbulence": rng.standard_normal((horizon, 3)),
-                "sensor": rng.standard_normal((horizon, self.reference.n_meas))}
+        return uas_draw_noise(rng, horizon, self.reference.n_meas)
 
     def initial(self, batch):
         return {"ref": self.reference.initial_state(batch), "mod": self.model.initial_state(batch)}
 
     def _run(self, loop, state, signals, start, noise):
-        import dataclasses
-        batch, steps = signals.shape[:2]
-        window = slice(start, start + steps)
-        return loop.advance(dataclasses.replace(state, step=start), steps=steps,
-                            fpa=signals[:, :, 3], heading=signals[:, :, 4],
-                            steady_wind=signals[:, :, :3].mean(axis=1),
-                            turbulence_noise=np.broadcast_to(noise["turbulence"][window], (batch, steps, 3)),
-                            sensor_noise=np.broadcast_to(noise["sensor"][window],
-                                                         (batch, steps, loop.n_meas)))
+        return uas_advance(loop, state, start, signals.shape[1], fpa=signals[:, :, 3],
+                           heading=signals[:, :, 4], steady_wind=signals[:, :, :3].mean(axis=1),
+                           noise=noise)
 
     def advance(self, state, signals, start, noise):
         ref_state, ref_seg = self._run(self.reference, state["ref"], signals, start, noise)

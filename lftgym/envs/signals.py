@@ -150,6 +150,22 @@ class SignalSet:
         first = points[:, :, 0]
         return np.where(np.isnan(self._initial) | self.constant, first, self._initial)
 
+    def segment_from_actions(self, actions: np.ndarray, first: np.ndarray | None = None,
+                             previous: np.ndarray | None = None
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One segment's samples from its actions (the first segment when ``first`` is None).
+
+        ``first`` holds the run constants' values (batch, n_signals) and ``previous`` the last
+        control points of the previous segment. Returns ``(values, first, last)``: the samples
+        (batch, segment_steps, n_signals), ``first`` (set from these actions in the first
+        segment) and this segment's last control points, the ``previous`` of the next one.
+        """
+        points = self.control_points(actions)
+        first = points[:, :, 0] if first is None else first
+        points = self.hold_constants(points, first)
+        previous = self.start_values(points) if previous is None else previous
+        return self.segment(points, previous), first, points[:, :, -1]
+
     def segment(self, points: np.ndarray, previous: np.ndarray) -> np.ndarray:
         """Sampled values over one segment.
 

@@ -375,13 +375,13 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         verified_g, lam0, first_crossings = None, None, np.zeros(0)
         for t in _BACKOFF if not problems else ():
             g_try = gamma2 * (1 + t) + t
-            ok, crossings, lam0 = fd.fdi_holds(aug, fd.numeric_Q(aug, num_terms, g_try, 0.0))
+            Q = fd.numeric_Q(aug, num_terms, g_try, 0.0)
+            ok, crossings, lam0 = fd.fdi_holds(aug, Q)
             if ok:
                 verified_g = g_try
                 break
             if t == 0.0:
-                first_crossings = fd.worst_frequencies(aug, fd.numeric_Q(aug, num_terms, g_try, 0.0),
-                                                       crossings)
+                first_crossings = fd.worst_frequencies(aug, Q, crossings)
         t_verify += time.perf_counter() - t1
         if verified_g is not None or problems:
             break

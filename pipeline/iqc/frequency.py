@@ -32,6 +32,11 @@ def responses(aug: Augmented, omegas: np.ndarray) -> np.ndarray:
     return out
 
 
+def _lambda_max(Q: np.ndarray, phis) -> np.ndarray:
+    """``max eig Lambda = max eig Phi^* Q Phi`` at each response ``Phi`` of ``phis``."""
+    return np.array([np.linalg.eigvalsh(p.conj().T @ Q @ p).max() for p in phis])
+
+
 def pencil_eigenvalues(aug: Augmented, Q: np.ndarray) -> np.ndarray:
     """Finite generalised eigenvalues z of the pencil whose unit-circle roots make Lambda singular.
 
@@ -56,8 +61,7 @@ def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, n
     eigenvalues within ``tol`` of the unit circle.
     """
     Q = 0.5 * (Q + Q.T)
-    phi0 = responses(aug, np.array([0.0]))[0]
-    lam0 = float(np.linalg.eigvalsh(phi0.conj().T @ Q @ phi0).max())
+    lam0 = float(_lambda_max(Q, responses(aug, np.array([0.0])))[0])
     if aug.nX == 0:
         return lam0 < 0, np.zeros(0), lam0
     z = pencil_eigenvalues(aug, Q)
@@ -65,7 +69,7 @@ def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, n
     crossings = np.unique(np.round(np.abs(np.angle(z[dist < tol])), 12))
     # cross-check: Lambda < 0 at a coarse grid and where eigenvalues come close to the circle
     probe = np.concatenate([np.linspace(0, np.pi, 128), np.abs(np.angle(z[dist < 1e-3]))])
-    worst = max(np.linalg.eigvalsh(p.conj().T @ Q @ p).max() for p in responses(aug, probe))
+    worst = _lambda_max(Q, responses(aug, probe)).max()
     return bool(lam0 < 0 and worst < 0 and crossings.size == 0), crossings, lam0
 
 
@@ -79,7 +83,7 @@ def worst_frequencies(aug: Augmented, Q: np.ndarray, crossings: np.ndarray, n: i
     out = [crossings]
     for lo, hi in zip(edges[:-1], edges[1:]):
         ws = np.linspace(lo, hi, n + 2)[1:-1]
-        lam = np.array([np.linalg.eigvalsh(p.conj().T @ Q @ p).max() for p in responses(aug, ws)])
+        lam = _lambda_max(Q, responses(aug, ws))
         if lam.max() > 0:
             out.append(ws[[np.argmax(lam)]])
     return np.unique(np.concatenate(out))

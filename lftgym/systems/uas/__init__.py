@@ -5,7 +5,11 @@ from __future__ import annotations
 from lftgym.systems.uas.actuators import Actuators
 from lftgym.systems.uas.aerodynamics import (CONTROL_NAMES, air_data, forces_moments,
                                              lift_drag_coefficients, wind_to_body)
+from lftgym.systems.uas.closed_loop import ClosedLoop, Flight, LoopState, Segment, linear_eom_step
+from lftgym.systems.uas.controller import TrackingController, default_controller, design_controller
+from lftgym.systems.uas.envelope import default_envelope
 from lftgym.systems.uas.eom import INPUT_NAMES, STATE_NAMES, eom, eom_derivative
+from lftgym.systems.uas.flight import run_flight
 from lftgym.systems.uas.params import AEROSONDE, AerosondeParams
 from lftgym.systems.uas.propulsion import propeller
 from lftgym.systems.uas.sensors import SensorNoise
@@ -18,15 +22,7 @@ __all__ = [
     "DiscreteDryden", "DrydenParams", "INPUT_NAMES", "STATE_NAMES", "SensorNoise", "Trim",
     "air_data", "dryden_filter", "dryden_params", "eom", "eom_derivative", "forces_moments",
     "format_trim", "lift_drag_coefficients", "propeller", "trim", "wind_to_body",
+    # closed loop of the case study (controller, reference, simulator, envelope, demo flight)
+    "ClosedLoop", "Flight", "LoopState", "Segment", "TrackingController", "default_controller",
+    "default_envelope", "design_controller", "linear_eom_step", "run_flight",
 ]
-
-# Closed loop of the case study (controller, reference, simulator, envelope, demo flight).
-from lftgym.systems.uas.closed_loop import (ClosedLoop, Flight, LoopState, Segment,  # noqa: E402
-                                            linear_eom_step)
-from lftgym.systems.uas.controller import (TrackingController, default_controller,  # noqa: E402
-                                           design_controller)
-from lftgym.systems.uas.envelope import default_envelope  # noqa: E402
-from lftgym.systems.uas.flight import run_flight  # noqa: E402
-
-__all__ += ["ClosedLoop", "Flight", "LoopState", "Segment", "TrackingController", "default_controller",
-            "default_envelope", "design_controller", "linear_eom_step", "run_flight"]

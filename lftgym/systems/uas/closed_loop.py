@@ -40,13 +40,14 @@ import numpy as np
 from lftgym._checks import as_finite_array
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.integrate import rk4_step
-from lftgym.linearize import jacobian, linearize
+from lftgym.linearize import jacobian
 from lftgym.statespace import StateSpace, zoh
 from lftgym.systems.uas import reference as ref
 from lftgym.systems.uas.actuators import Actuators
 from lftgym.systems.uas.aerodynamics import forces_moments, wind_to_body
-from lftgym.systems.uas.controller import TrackingController, aero_jacobians, default_controller
-from lftgym.systems.uas.eom import STATE_NAMES, eom, eom_derivative
+from lftgym.systems.uas.controller import (TrackingController, aero_jacobians, default_controller,
+                                           discrete_eom)
+from lftgym.systems.uas.eom import STATE_NAMES, eom_derivative
 from lftgym.systems.uas.sensors import SensorNoise
 from lftgym.systems.uas.trim import trim
 from lftgym.systems.uas.wind import DrydenParams, dryden_filter, dryden_params
@@ -121,6 +122,11 @@ class Flight:
     final: LoopState
 
 
+def _wrap_angle(angle):
+    """``angle`` wrapped to ``[-pi, pi)``."""
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def measurement_sigmas(airspeed: float, sensors: SensorNoise | None = None) -> np.ndarray:
     """Noise sigma of each measured state, in the order of :data:`MEASUREMENT_NAMES`."""
     sensors = SensorNoise() if sensors is None else sensors
@@ -133,9 +139,7 @@ def measurement_sigmas(airspeed: float, sensors: SensorNoise | None = None) -> n
 
 def linear_eom_step(airspeed: float = 25.0, dt: float = 0.02) -> EomStep:
     """The discrete linearised EOM ``x_bar -> A_d x_bar + B_d u_bar`` (eq. (4)) as an ``eom_step``."""
-    condition = trim(airspeed)
-    lin = linearize(eom(), condition.x, condition.u)
-    Ad, Bd = zoh(lin.A, lin.B, dt)
+    Ad, Bd = discrete_eom(trim(airspeed), dt)
     return lambda x_bar, u_bar: x_bar @ Ad.T + u_bar @ Bd.T
 
 
@@ -228,9 +232,10 @@ class ClosedLoop:
         return self.actuators.step(positions, command, self.dt)
 
     @staticmethod
-    def _to_path_frame(e: np.ndarray, cos_h, sin_h) -> np.ndarray:
-        """Rotate the north/east entries (9, 10) of errors into the path frame; wrap psi (8)."""
-        e[..., 8] = (e[..., 8] + np.pi) % (2.0 * np.pi) - np.pi
+    def _to_path_frame(e: np.ndarray, cos_h, sin_h, *, wrap: bool = True) -> np.ndarray:
+        """Rotate the north/east entries (9, 10) of errors into the path frame (in place); wrap psi (8)."""
+        if wrap:
+            e[..., 8] = _wrap_angle(e[..., 8])
         dn, de = e[..., 9].copy(), e[..., 10]
         e[..., 9] = cos_h * dn + sin_h * de
         e[..., 10] = -sin_h * dn + cos_h * de
@@ -324,10 +329,7 @@ class ClosedLoop:
         # Reference relative to the moving trim, and the noise in the controller's error frame.
         times = (state.step + np.arange(steps)) * self.dt
         ref_bar = ref_seg.state - self.trim_state(times)
-        noise_path = noise.copy()
-        noise_path[..., 8] = 0.0
-        noise_path = self._to_path_frame(noise_path, cos_h, sin_h)
-        noise_path[..., 8] = noise[..., 8]
+        noise_path = self._to_path_frame(noise.copy(), cos_h, sin_h, wrap=False)
         drive = turb @ self._Bw.T
 
         x_bar, act, ctrl, eta = state.x_bar, state.actuators, state.controller, state.dryden
@@ -340,7 +342,7 @@ class ClosedLoop:
             for j in range(steps):
                 err = self._to_path_frame(x_bar - ref_bar[:, j], cos_h[:, j], sin_h[:, j])
                 measured = err + noise_path[:, j]
-                measured[:, 8] = (measured[:, 8] + np.pi) % (2.0 * np.pi) - np.pi
+                measured[:, 8] = _wrap_angle(measured[:, 8])
                 ctrl_next, command = self.controller.step(ctrl, measured)
                 act_next = self._actuate(act, command)
                 u_bar = self._forces(x_bar, act_next, wind, eta @ self._Cw.T)
@@ -442,8 +444,7 @@ class ClosedLoop:
 
         States ``[x_bar (12); interconnection (16)]``, input ``d``, output ``x_bar``.
         """
-        lin = linearize(eom(), self.trim.x, self.trim.u)
-        Ad, Bd = zoh(lin.A, lin.B, self.dt)
+        Ad, Bd = discrete_eom(self.trim, self.dt)
         ic = self.linear_interconnection()
         Bx, Bd_ = ic.B[:, :12], ic.B[:, 12:]
         Dx, Dd = ic.D[:, :12], ic.D[:, 12:]

@@ -53,6 +53,7 @@ DEFAULT_WEIGHTS: dict[str, float] = {
 }
 
 INTEGRATED = ("pn", "pe", "pd")
+_INTEGRATED_INDEX = [STATE_NAMES.index(s) for s in INTEGRATED]
 
 
 def aero_jacobians(condition: Trim) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -66,6 +67,12 @@ def aero_jacobians(condition: Trim) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
     jac = jacobian(fun, np.concatenate([condition.x, condition.controls, np.zeros(3)]))
     return jac[:, :12], jac[:, 12:16], jac[:, 16:19]
+
+
+def discrete_eom(condition: Trim, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(A_d, B_d)``: the EOM linearised at trim and ZOH-discretised at ``dt`` (the paper's eq. (4))."""
+    lin = linearize(eom(), condition.x, condition.u)
+    return zoh(lin.A, lin.B, dt)
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,8 +129,7 @@ def design_plant(condition: Trim, actuators: Actuators, dt: float, weights: dict
 
     ``w`` is the body gust divided by ``gust_scale``; outputs the weighted performance ``z``.
     """
-    lin = linearize(eom(), condition.x, condition.u)
-    Ad, Bd = zoh(lin.A, lin.B, dt)
+    Ad, Bd = discrete_eom(condition, dt)
     Fx, Fa, Fw = aero_jacobians(condition)
     act = actuators.linear(dt)
     Aa, Ba = act.A, act.B
@@ -133,9 +139,8 @@ def design_plant(condition: Trim, actuators: Actuators, dt: float, weights: dict
     A[:12, :12] = Ad + Bd @ Fx
     A[:12, 12:16] = Bd @ Fa @ Aa
     A[12:16, 12:16] = Aa
-    pos = [STATE_NAMES.index(s) for s in INTEGRATED]
     A[16:, 16:] = np.eye(3)
-    A[16:, pos] = dt * np.eye(3)
+    A[16:, _INTEGRATED_INDEX] = dt * np.eye(3)
     B[:12, :3] = Bd @ Fw @ np.diag(gust_scale)
     B[:12, 3:] = Bd @ Fa @ Ba
     B[12:16, 3:] = Ba
@@ -189,9 +194,8 @@ def design_controller(*, airspeed: float = 25.0, dt: float = 0.02, actuators: Ac
     K = synth.K_
     Kx, Ka, Ki = K[:, :12], K[:, 12:16], K[:, 16:]
     act = actuators.linear(dt)
-    pos = [STATE_NAMES.index(s) for s in INTEGRATED]
     T = np.zeros((3, 12))
-    T[np.arange(3), pos] = 1.0
+    T[np.arange(3), _INTEGRATED_INDEX] = 1.0
     A = np.block([[act.A + act.B @ Ka, act.B @ Ki], [np.zeros((3, 4)), np.eye(3)]])
     B = np.vstack([act.B @ Kx, dt * T])
     system = StateSpace(A, B, np.hstack([Ka, Ki]), Kx, dt)

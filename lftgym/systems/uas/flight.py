@@ -39,7 +39,8 @@ def demo_flight(loop: ClosedLoop | None = None, *, duration: float = DURATION,
 
 def summarise(loop: ClosedLoop, flight: Flight) -> dict:
     """Eigenvalues at trim, tracking errors and envelope membership of a one-trajectory flight."""
-    poles = loop.linear_closed_loop().poles
+    linear = loop.linear_closed_loop()
+    poles = linear.poles
     env = default_envelope()
     values = env.select(flight_variables(loop, flight.x_bar, flight.u_bar), ENVELOPE_NAMES)[0]
     inside = env.contains(values)
@@ -50,7 +51,7 @@ def summarise(loop: ClosedLoop, flight: Flight) -> dict:
     return {
         "eigenvalues": poles[np.argsort(-np.abs(poles))],
         "spectral_radius": float(np.abs(poles).max()),
-        "schur_stable": bool(np.abs(poles).max() < 1.0),
+        "schur_stable": linear.is_stable(),
         "max_position_error_m": float(pos.max()),
         "rms_position_error_m": float(np.sqrt(np.mean(pos**2))),
         "max_abs_error_along_cross_down_m": np.abs(err[:, 9:12]).max(axis=0).tolist(),

@@ -14,7 +14,6 @@ _GYRO = ("p", "q", "r")
 _ACCEL = ("ax", "ay", "az")
 _GPS_NE = ("pn", "pe")
 _HEIGHT = ("h", "pd")
-_AIRSPEED = ("Va",)
 
 
 @dataclass(frozen=True, kw_only=True)
