@@ -150,3 +150,12 @@ def test_cmaes_on_lti_pair_reaches_exact_gain():
     assert 0.99 * exact <= result.best_objective <= exact * (1 + 1e-9)
     mc = agents.make("monte-carlo").run(env, 300, seed=0)
     assert mc.best_objective <= exact * (1 + 1e-9)
+
+
+def test_json_form_has_no_non_standard_numbers_inside_arrays():
+    import json
+
+    from agents.base import _jsonable
+
+    data = _jsonable({"curve": np.array([-np.inf, 1.0, np.nan]), "best": np.float64(np.inf)})
+    assert json.loads(json.dumps(data, allow_nan=False)) == {"curve": [-1e308, 1.0, None], "best": 1e308}
