@@ -18,6 +18,7 @@ IQC analysis sees (performance channel and signal IQCs).
 from __future__ import annotations
 
 import functools
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -100,7 +101,7 @@ def _model_kwargs(model: Model) -> dict[str, Any]:
     return {"model": lpv, "scheduling": scheduling}
 
 
-class Case:
+class Case(ABC):
     """Common interface of the study's cases (see the module docstring)."""
 
     name: str
@@ -118,11 +119,13 @@ class Case:
         return {"name": self.name, "dt": self.dt, "envelope": self.envelope.bounds(),
                 "x0": self.x0, "u0": self.u0}
 
+    @abstractmethod
     def coverage(self, cfg: CoverageConfig) -> CoverageData:
-        raise NotImplementedError
+        """Simulation database for the CFNN: runs with their in-envelope samples and spreads."""
 
+    @abstractmethod
     def error_env(self, model: Model, cfg: ErrorGainConfig) -> ErrorGain:
-        raise NotImplementedError
+        """ErrorGain env of the system against ``model`` (eq. (14))."""
 
     def gain_env(self, cfg: ErrorGainConfig) -> ErrorGain:
         """Falsification env of the nonlinear system's own gain ``||y|| / ||d||``."""
@@ -131,8 +134,9 @@ class Case:
 
     performance_outputs: int
 
+    @abstractmethod
     def closed_loop(self, lft: LFT) -> LFT:
-        raise NotImplementedError
+        """The LFT the IQC analysis sees, from the model's LFT."""
 
 
 class UASCase(Case):
