@@ -258,3 +258,17 @@ def test_recentring_preserves_the_lpv_matrices():
     shifted = LFT(G, 3, {"a": 2, "b": 1}, 2, 2, dt=1.0)
     rho = np.array([[0.5, -0.2], [-0.1, 0.6]])
     assert np.allclose(shifted.matrices(rho - [0.3, -0.4]), lft.matrices(rho), atol=1e-12)
+
+
+def test_gamma_is_invariant_to_the_units_of_the_outputs():
+    # The performance outputs are normalised by the nominal H-inf norm before solving, so an LFT
+    # whose outputs are 1000 times larger gets exactly 1000 times the gamma (the same SDP).
+    from pipeline.iqc.analysis import performance_scale, scale_outputs
+
+    lft = random_lft(3, {"a": 2}, 2, 2, seed=5)
+    unc = {"a": SLTV((-0.3, 0.3))}
+    small = analyze(lft, unc, solver="CLARABEL")
+    large = analyze(scale_outputs(lft, 1000.0), unc, solver="CLARABEL")
+    assert small.verified and large.verified
+    assert large.gamma == pytest.approx(1000.0 * small.gamma, rel=1e-9)
+    assert large.output_scale == pytest.approx(1000.0 * performance_scale(lft, unc), rel=1e-9)

@@ -18,14 +18,16 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cvxpy as cp
 import numpy as np
 
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.lft import LFT
+from lftgym.statespace import StateSpace
 from pipeline.iqc import frequency as fd
+from pipeline.iqc.hinf import hinf_norm
 from pipeline.iqc.kyp import Augmented, PlantSignals, kyp_problem, lmi, max_eig, quadratic_form
 from pipeline.iqc.multipliers import (BandedWhiteMultiplier, NormBoundedMultiplier,
                                       SLTVMultiplier)
@@ -65,7 +67,11 @@ class IQCResult:
         Number of scalar decision variables of the (last) SDP.
     multipliers : dict
         Per block or signal name, the multiplier matrices found (``D``, ``G``, ``D2``, ``G2``,
-        ``X``, ``x``), made exactly feasible.
+        ``X``, ``x``), made exactly feasible, of the problem with the outputs divided by
+        ``output_scale`` (as is ``max_eig``).
+    output_scale : float
+        The factor the performance outputs were divided by before solving
+        (:func:`performance_scale`); ``gamma`` and ``gamma_solver`` are in the original units.
     """
 
     gamma: float | None
@@ -84,6 +90,7 @@ class IQCResult:
     n_frequencies: int = 0
     multipliers: dict = field(default_factory=dict)
     message: str = ""
+    output_scale: float = 1.0
 
 
 def _check_solver(solver: str) -> str:
@@ -257,15 +264,52 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
     if method not in ("kyp", "frequency"):
         raise ConfigError(f"method must be 'kyp' or 'frequency', got {method!r}")
     base = dict(solver=solver, method=method)
-    assembled = assemble(lft, uncertainties, performance, signals)
+    scale = performance_scale(lft, uncertainties, performance)
+    assembled = assemble(scale_outputs(lft, 1.0 / scale), uncertainties, performance, signals)
     if assembled is None:
         return IQCResult(gamma=math.inf, verified=False, status="unstable nominal", **base,
                          message="the LFT at the centre of the parameter bounds is not Schur stable")
     aug, mults, terms, cons = assembled
     if method == "kyp":
-        return _run_kyp(aug, mults, terms, cons, solver, solver_options, eps, verbose, t0, base)
-    return _run_frequency(aug, mults, terms, cons, solver, solver_options, eps, grid, max_rounds,
-                          verbose, t0, base)
+        result = _run_kyp(aug, mults, terms, cons, solver, solver_options, eps, verbose, t0, base)
+    else:
+        result = _run_frequency(aug, mults, terms, cons, solver, solver_options, eps, grid, max_rounds,
+                                verbose, t0, base)
+    unscale = lambda g: None if g is None else g * scale  # noqa: E731
+    return replace(result, gamma=unscale(result.gamma), gamma_solver=unscale(result.gamma_solver),
+                   output_scale=scale)
+
+
+def performance_scale(lft: LFT, uncertainties: Mapping, performance: L2Gain | None = None) -> float:
+    """H-inf norm of the performance channel of the nominal LFT at the centre of the bounds.
+
+    :func:`analyze` divides the performance outputs by it, so that the SDP's gamma is near 1
+    whatever the units of the outputs (on the UAS loop, 89), and multiplies gamma back: the
+    scaling is exact (``||y / s|| <= g ||d||`` iff ``||y|| <= s g ||d||``) and it keeps first-order
+    solvers such as SCS accurate. Returns 1 when there is no finite positive norm (unstable or
+    zero nominal) or when the inputs are malformed (:func:`assemble` then says what is wrong).
+    """
+    try:
+        inputs, outputs = (performance or L2Gain()).resolve(lft.nu, lft.ny)
+        centre = [0.5 * (uncertainties[n].bounds[0] + uncertainties[n].bounds[1])
+                  if isinstance(uncertainties[n], SLTV) else 0.0 for n in lft.block_names]
+        M = lft.matrices(np.array(centre, dtype=float))
+    except (ConfigError, ShapeError, KeyError, TypeError, IndexError):
+        return 1.0
+    nx = lft.nx
+    nominal = StateSpace(M[:nx, :nx], M[:nx, nx:][:, inputs], M[nx:, :nx][outputs],
+                         M[nx:, nx:][np.ix_(outputs, inputs)], dt=lft.dt)
+    norm, _ = hinf_norm(nominal)
+    return float(norm) if np.isfinite(norm) and norm > 0 else 1.0
+
+
+def scale_outputs(lft: LFT, factor: float) -> LFT:
+    """The LFT with its outputs ``y`` multiplied by ``factor``."""
+    if factor == 1.0:
+        return lft
+    G = lft.G.copy()
+    G[lft.nx + lft.size:, :] *= factor
+    return LFT(G, lft.nx, lft.block_sizes, lft.nu, lft.ny, dt=lft.dt)
 
 
 def assemble(lft: LFT, uncertainties: Mapping, performance: L2Gain | None = None,
