@@ -42,18 +42,27 @@ def check_int(value, name: str, minimum: int) -> int:
     return int(value)
 
 
-def _jsonable(value):
-    """Convert numpy scalars and arrays (also nested in dicts and lists) to plain JSON types."""
+def jsonable(value, *, infinity: float | str = 1e308):
+    """Convert numpy scalars and arrays (also nested in dicts and lists) to plain JSON types.
+
+    NaN becomes None and +-inf becomes +-``infinity``: a large number (the default, so that a
+    result reloads as floats) or, with ``infinity="inf"``, the strings "inf" and "-inf" (for
+    reports people read). Other objects become their ``repr``.
+    """
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v, infinity=infinity) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v, infinity=infinity) for v in value]
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist(), infinity=infinity)
     if isinstance(value, np.generic):
-        return _jsonable(value.item())
+        return jsonable(value.item(), infinity=infinity)
     if isinstance(value, float) and not np.isfinite(value):
-        return None if np.isnan(value) else (1e308 if value > 0 else -1e308)
+        if np.isnan(value):
+            return None
+        if isinstance(infinity, str):
+            return infinity if value > 0 else "-" + infinity
+        return infinity if value > 0 else -infinity
     if value is None or isinstance(value, (str, int, float, bool)):
         return value
     return repr(value)  # e.g. a storage object among an agent's settings
@@ -149,7 +158,7 @@ class FalsificationResult:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form (numpy converted); :meth:`from_dict` inverts it."""
-        return _jsonable(asdict(self))
+        return jsonable(asdict(self))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FalsificationResult:
@@ -242,7 +251,7 @@ class CountingEvaluator:
         self.result.evaluations.append(Evaluation(
             params=[float(p) for p in np.asarray(params, dtype=float).ravel()],
             objective=float(objective), wall_time=float(wall_time),
-            info=_jsonable(info or {}), phase=phase))
+            info=jsonable(info or {}), phase=phase))
 
     def evaluate(self, params, *, phase: str = "search", with_info: bool = False):
         """Evaluate a batch ``(n, param_dim)`` in one call to the env; return the objectives.
@@ -285,7 +294,7 @@ class Agent(ABC):
 
     def settings(self) -> dict[str, Any]:
         """The constructor settings (public attributes not ending in ``_``)."""
-        return {k: _jsonable(v) for k, v in vars(self).items()
+        return {k: jsonable(v) for k, v in vars(self).items()
                 if not k.startswith("_") and not k.endswith("_")}
 
     def run(self, env, budget: int, seed: int | None = None) -> FalsificationResult:

@@ -11,31 +11,17 @@ run's stages (computed or loaded from the cache); nothing is filled in.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agents.base import jsonable
 from pipeline.config import StudyConfig
 
 #: relative tolerance of the comparisons in the findings (solver accuracy)
 RTOL = 1e-6
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return _jsonable(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    return value
 
 
 def _beta(entry: dict) -> float:
@@ -150,7 +136,7 @@ def _markdown(res: dict, found: dict, plots: list[str]) -> str:
     for key, item in found.items():
         verdict = {True: "holds", False: "does NOT hold", None: "not checked"}[item["holds"]]
         detail = {k: v for k, v in item.items() if k != "holds"}
-        L.append(f"- {names[key]}: **{verdict}**. `{json.dumps(_jsonable(detail), default=str)}`")
+        L.append(f"- {names[key]}: **{verdict}**. `{json.dumps(jsonable(detail, infinity='inf'))}`")
     L += ["", "## Stage times (s; original computation, also when served from the cache)", "",
           "| stage | seconds | from cache |", "|---|---|---|"]
     for name, st in res["stages"].items():
@@ -239,6 +225,6 @@ def write_report(res: dict, config: StudyConfig, out: str | Path) -> dict[str, P
     payload = {**{k: v for k, v in res.items() if k != "coverage"}, "coverage": coverage,
                "settings": asdict(config), "findings": found, "plots": plots}
     paths = {"json": out / "report.json", "md": out / "report.md"}
-    paths["json"].write_text(json.dumps(_jsonable(payload), indent=1))
+    paths["json"].write_text(json.dumps(jsonable(payload, infinity="inf"), indent=1))
     paths["md"].write_text(_markdown(res, found, plots))
     return paths

@@ -155,7 +155,9 @@ def test_cmaes_on_lti_pair_reaches_exact_gain():
 def test_json_form_has_no_non_standard_numbers_inside_arrays():
     import json
 
-    from agents.base import _jsonable
+    from agents.base import jsonable
 
-    data = _jsonable({"curve": np.array([-np.inf, 1.0, np.nan]), "best": np.float64(np.inf)})
+    data = jsonable({"curve": np.array([-np.inf, 1.0, np.nan]), "best": np.float64(np.inf)})
     assert json.loads(json.dumps(data, allow_nan=False)) == {"curve": [-1e308, 1.0, None], "best": 1e308}
+    readable = jsonable({"gamma": np.array([np.inf, -np.inf])}, infinity="inf")
+    assert readable == {"gamma": ["inf", "-inf"]}
