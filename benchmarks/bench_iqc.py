@@ -1,4 +1,4 @@
-"""Benchmark of pipeline.iqc: assembly and solve time against LMI size, Clarabel and SCS side by side.
+"""Benchmark of pipeline.iqc: assembly and solve time against LMI size, IPM, Clarabel and SCS side by side.
 
 Each case is a random LFT (fixed seed, :func:`pipeline.iqc.examples.random_lft`) with
 rate-bounded SLTV blocks (L = 2), a rectangular norm-bounded Delta_E, disturbance inputs of which
@@ -8,7 +8,8 @@ in its own subprocess with a wall-clock limit (the CPU is shared: one solve at a
 
 Usage::
 
-    python benchmarks/bench_iqc.py                       # all cases up to "large", both solvers
+    python benchmarks/bench_iqc.py                       # cases up to "large": KYP with Clarabel
+                                                         # and SCS, frequency route with IPM
     python benchmarks/bench_iqc.py --cases case --timeout 600
     python benchmarks/bench_iqc.py --methods kyp frequency --solvers CLARABEL SCS
     python benchmarks/bench_iqc.py --sizes --cases tiny small medium large case
@@ -77,6 +78,15 @@ def sizes(name: str) -> str:
             f"multiplier vars {n_mult:6d} P vars {n_p:6d} numpy assembly {t_asm:.3f} s")
 
 
+def combinations(methods: list[str], solvers: list[str]) -> list[tuple[str, str]]:
+    """(method, solver) pairs to run. IPM solves the frequency route only; when it is among the
+    solvers, the frequency route runs with IPM alone (the cvxpy solvers are slower there than on KYP)."""
+    solvers = [s.upper() for s in solvers]
+    with_ipm = "IPM" in solvers
+    return [(m, s) for m in methods for s in solvers
+            if not with_ipm or (s == "IPM") == (m == "frequency")]
+
+
 def _limit_memory(gb: float) -> None:
     import resource
 
@@ -87,8 +97,9 @@ def _limit_memory(gb: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="+", default=["tiny", "small", "medium", "large"], choices=list(CASES))
-    ap.add_argument("--solvers", nargs="+", default=["CLARABEL", "SCS"])
-    ap.add_argument("--methods", nargs="+", default=["kyp"], choices=["kyp", "frequency"])
+    ap.add_argument("--solvers", nargs="+", default=["IPM", "CLARABEL", "SCS"],
+                    help="IPM (pipeline.iqc.ipm) runs the frequency route only; it is skipped for kyp")
+    ap.add_argument("--methods", nargs="+", default=["kyp", "frequency"], choices=["kyp", "frequency"])
     ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit per solve (s)")
     ap.add_argument("--max-memory-gb", type=float, default=6.0,
                     help="address-space limit of each solve's subprocess (the machine is shared)")
@@ -107,27 +118,26 @@ def main() -> None:
     print(head)
     print("-" * len(head))
     for name in args.cases:
-        for method in args.methods:
-            for solver in args.solvers:
-                cmd = [sys.executable, __file__, "--one", name, solver, method]
-                t0 = time.perf_counter()
-                try:
-                    out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
-                                         preexec_fn=lambda: _limit_memory(args.max_memory_gb))
-                    r = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
-                    err = "" if r else (f"crashed: signal {-out.returncode} (memory limit "
-                                        f"{args.max_memory_gb:g} GB?)" if out.returncode < 0 else
-                                        (out.stderr.strip().splitlines() or ["?"])[-1][:70])
-                except subprocess.TimeoutExpired:
-                    r, err = None, f"not finished within {args.timeout:.0f} s"
-                if r is None:
-                    print(f"{name:7s} {method:9s} {solver:8s} {'':>4s} {'':>6s} {'':>7s} {'':>8s} "
-                          f"{time.perf_counter() - t0:8.1f} {'-':>10s}  {err}", flush=True)
-                    continue
-                gamma = f"{r['gamma']:.6f}" if r["gamma"] is not None else "None"
-                print(f"{name:7s} {method:9s} {solver:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
-                      f"{r['solve']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
-                      f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''})", flush=True)
+        for method, solver in combinations(args.methods, args.solvers):
+            cmd = [sys.executable, __file__, "--one", name, solver, method]
+            t0 = time.perf_counter()
+            try:
+                out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
+                                     preexec_fn=lambda: _limit_memory(args.max_memory_gb))
+                r = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
+                err = "" if r else (f"crashed: signal {-out.returncode} (memory limit "
+                                    f"{args.max_memory_gb:g} GB?)" if out.returncode < 0 else
+                                    (out.stderr.strip().splitlines() or ["?"])[-1][:70])
+            except subprocess.TimeoutExpired:
+                r, err = None, f"not finished within {args.timeout:.0f} s"
+            if r is None:
+                print(f"{name:7s} {method:9s} {solver:8s} {'':>4s} {'':>6s} {'':>7s} {'':>8s} "
+                      f"{time.perf_counter() - t0:8.1f} {'-':>10s}  {err}", flush=True)
+                continue
+            gamma = f"{r['gamma']:.6f}" if r["gamma"] is not None else "None"
+            print(f"{name:7s} {method:9s} {solver:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
+                  f"{r['solve']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
+                  f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''})", flush=True)
 
 
 if __name__ == "__main__":

@@ -12,10 +12,9 @@ import argparse
 import os
 import time
 
-# Small dense matrices: multithreaded BLAS only adds contention here (20x slower measured on a
-# shared 2-core machine); set before numpy loads, and only where the caller has not chosen.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+from pipeline.threads import single_threaded_blas
+
+single_threaded_blas(openmp=True)  # before numpy loads: small dense matrices (pipeline.threads)
 
 from lftgym.systems.uas import eom, trim
 from lftgym.systems.uas.envelope import default_envelope

@@ -14,9 +14,13 @@ import sys
 import time
 from pathlib import Path
 
-from lftgym.errors import LftgymError
-from pipeline import settings
-from pipeline.config import SYSTEMS, load_config
+from pipeline.threads import single_threaded_blas
+
+single_threaded_blas()  # before numpy loads (pipeline.threads)
+
+from lftgym.errors import LftgymError  # noqa: E402
+from pipeline import settings  # noqa: E402
+from pipeline.config import SYSTEMS, load_config  # noqa: E402
 
 log = logging.getLogger("lftgym.pipeline")
 

@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from pipeline.threads import single_threaded_blas
+
 COMMANDS = {
     "trim": ("lftgym.systems.uas.trim", "print the trim of the UAS at an airspeed and flight-path angle"),
     "flight": ("lftgym.systems.uas.flight", "fly the 60 s case-study flight and save its plot"),
@@ -32,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    single_threaded_blas()  # before numpy loads (pipeline.threads)
     module = importlib.import_module(COMMANDS[args.command][0])
     return int(module.main(argv[1:]) or 0)
 

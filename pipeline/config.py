@@ -146,7 +146,10 @@ class ErrorGainConfig:
 class IQCConfig:
     """IQC analysis of the closed-loop LFT for each chosen m, with and without Delta_E."""
 
-    solver: str = "SCS"
+    solver: str = "IPM"
+    """"IPM" (pipeline.iqc.ipm: the frequency route's grid SDP solved with its structure) or any
+    installed cvxpy SDP solver ("SCS", "CLARABEL"; these did not finish the m >= 1 analyses of the
+    UAS within 150 s)."""
     timeout_s: float | None = 150.0
     """Wall-clock limit of one analysis (s; it runs in a child process): past it the stage records
     status "timeout" and no gamma. None: no limit."""
@@ -154,10 +157,14 @@ class IQCConfig:
     """Which chosen m to analyse; None: all of them."""
     method: str = "frequency"
     """"frequency" (multipliers on a frequency grid, then verified on the whole unit circle) or
-    "kyp" (the KYP LMI). On the UAS closed loop (28 states) the KYP route with SCS did not verify
-    the linear loop's gamma in 160 s where the frequency route did in 50 s."""
+    "kyp" (the KYP LMI, cvxpy solvers only). On the UAS closed loop (28 states) the KYP route with
+    SCS did not verify the linear loop's gamma in 160 s where the frequency route did in 50 s."""
     grid: int = 24
     """Initial frequency grid of the "frequency" method."""
+    eps: float = 1e-4
+    """Strictness margin of the LMIs (``pipeline.iqc.analyze``'s ``eps``). On the UAS m = 1 loop
+    the frequency route verified gamma 133.675 in 2 grid rounds with 1e-4 against 133.679 in 4
+    rounds (twice the time) with 1e-6."""
     max_rounds: int = 8
     """Grid refinements of the "frequency" method before giving up verification."""
     rate_bounds: bool = True

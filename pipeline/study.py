@@ -356,7 +356,7 @@ class Study:
         start = time.perf_counter()
         outcome = _call_with_timeout(
             lambda: _iqc_summary(analyze(lft, unc, L2Gain(), solver=c.solver, signals=signals, method=c.method,
-                                         grid=c.grid, max_rounds=c.max_rounds)), c.timeout_s)
+                                         grid=c.grid, max_rounds=c.max_rounds, eps=c.eps)), c.timeout_s)
         if outcome is None:
             log.warning("IQC analysis stopped after the time limit iqc.timeout_s = %s s", c.timeout_s)
             outcome = {"gamma": None, "verified": False, "status": "timeout", "lmi_dim": None,

@@ -25,7 +25,7 @@ TINY = {"pnlss": {"samples": 200},
         "coverage": {"budget": 12, "database": 12, "n_segments": 2, "segment_steps": 20},
         "cfnn": {"ms": [1], "epochs": 1, "patience": 1, "batch_size": 32},
         "error_gain": {"budget": 6, "sandwich_budget": 6, "n_segments": 2, "segment_steps": 20},
-        "iqc": {"ms": None, "method": "kyp", "timeout_s": 60.0}}
+        "iqc": {"ms": None, "method": "frequency", "timeout_s": 60.0}}
 
 
 def two_masses() -> SmallSystem:

@@ -26,6 +26,7 @@ import numpy as np
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.lft import LFT
 from lftgym.statespace import StateSpace
+from pipeline.iqc import ipm
 from pipeline.iqc import frequency as fd
 from pipeline.iqc.hinf import hinf_norm
 from pipeline.iqc.kyp import Augmented, PlantSignals, kyp_problem, lmi, max_eig, quadratic_form
@@ -33,6 +34,8 @@ from pipeline.iqc.multipliers import (BandedWhiteMultiplier, NormBoundedMultipli
                                       SLTVMultiplier)
 from pipeline.iqc.uncertainty import SLTV, BandedWhite, L2Gain, NormBounded
 
+IPM = "IPM"
+"""The structure-exploiting interior-point method of :mod:`pipeline.iqc.ipm` (frequency route)."""
 _SOLVER_DEFAULTS = {"SCS": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iters": 20000}}
 _BACKOFF = (0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3)
 
@@ -93,10 +96,16 @@ class IQCResult:
     output_scale: float = 1.0
 
 
-def _check_solver(solver: str) -> str:
+def _check_solver(solver: str, method: str) -> str:
     name = str(solver).upper()
+    if name == IPM:
+        if method != "frequency":
+            raise ConfigError(f"solver {IPM!r} (pipeline.iqc.ipm) solves the frequency route only; "
+                              f"use method='frequency' or a cvxpy solver {cp.installed_solvers()}")
+        return name
     if name not in cp.installed_solvers():
-        raise ConfigError(f"unknown or uninstalled solver {solver!r}; installed: {cp.installed_solvers()}")
+        raise ConfigError(f"unknown or uninstalled solver {solver!r}; installed: "
+                          f"{[IPM, *cp.installed_solvers()]}")
     return name
 
 
@@ -243,7 +252,10 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
     performance : L2Gain, optional
         Inputs and outputs of the gain (default: all inputs to all outputs).
     solver : str
-        Any installed cvxpy SDP solver (``"CLARABEL"``, ``"SCS"``, ...).
+        Any installed cvxpy SDP solver (``"CLARABEL"``, ``"SCS"``, ...), or ``"IPM"``: the
+        structure-exploiting interior-point method of :mod:`pipeline.iqc.ipm` (frequency route
+        only; at the case-study size it verifies in under a minute where the cvxpy solvers do
+        not finish, see ``benchmarks/bench_iqc.py``).
     signals : sequence of BandedWhite
         Signal IQCs on performance input channels (the robust D-to-l2 gain of the paper).
     method : {"kyp", "frequency"}
@@ -251,18 +263,21 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
         frequency grid (``grid`` points, refined up to ``max_rounds`` times), then verified on the
         whole unit circle by the symplectic-pencil test (:mod:`pipeline.iqc.frequency`).
     eps : float
-        Margin: the LMI is imposed as ``L + eps I <= 0``.
+        Margin: the KYP LMI is imposed as ``L + eps I <= 0``, the grid LMIs of the frequency
+        route as ``Lambda(w_k) + eps I <= 0`` (on the free inputs; the outputs are normalised, so
+        ``eps`` is relative to a nominal gain of 1). A larger margin holds between grid points
+        sooner (fewer refinement rounds) at a cost of about ``eps / 2`` in the normalised gamma.
     solver_options : dict, optional
-        Passed to ``cvxpy.Problem.solve``.
+        Passed to ``cvxpy.Problem.solve`` (or to :func:`pipeline.iqc.ipm.solve_grid`).
 
     Returns
     -------
     IQCResult
     """
     t0 = time.perf_counter()
-    solver = _check_solver(solver)
     if method not in ("kyp", "frequency"):
         raise ConfigError(f"method must be 'kyp' or 'frequency', got {method!r}")
+    solver = _check_solver(solver, method)
     base = dict(solver=solver, method=method)
     scale = performance_scale(lft, uncertainties, performance)
     assembled = assemble(scale_outputs(lft, 1.0 / scale), uncertainties, performance, signals)
@@ -337,13 +352,16 @@ def assemble(lft: LFT, uncertainties: Mapping, performance: L2Gain | None = None
     return aug, mults, terms, cons
 
 
-def _finish(problem, aug, status, msg, t_build, t_solve, base, **extra) -> IQCResult:
-    nvar = sum(v.size for v in problem.variables())
+def _finish(nvar: int, aug, status, msg, t_build, t_solve, base, **extra) -> IQCResult:
     # the frequency route's LMIs are nU x nU (complex), the KYP LMI is (nX + nU) x (nX + nU)
     dim = aug.sig.nU if base["method"] == "frequency" else aug.dim
     return IQCResult(gamma=None, verified=False, status=status, solver_status=status if not msg else msg,
                      assembly_time=t_build, solve_time=t_solve, lmi_dim=dim, n_variables=nvar,
-                     **base, **extra)
+                     message=msg, **base, **extra)
+
+
+def _n_variables(problem: cp.Problem) -> int:
+    return sum(v.size for v in problem.variables())
 
 
 def _outcome(status: str) -> str:
@@ -370,7 +388,7 @@ def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -
         if attempt == 0:
             t_build += getattr(problem, "compilation_time", 0.0) or 0.0
         if g.value is None:
-            return _finish(problem, aug, _outcome(status), msg, t_build, t_solve, base)
+            return _finish(_n_variables(problem), aug, _outcome(status), msg, t_build, t_solve, base)
         t1 = time.perf_counter()
         gamma2 = float(g.value)
         num_terms, problems = _numeric(mults, aug)
@@ -385,7 +403,7 @@ def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -
         t_verify += time.perf_counter() - t1
         if verified_g is not None or problems:
             break
-    res = _finish(problem, aug, "verified" if verified_g is not None else "unverified", "",
+    res = _finish(_n_variables(problem), aug, "verified" if verified_g is not None else "unverified", "",
                   t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam,
                   multipliers={m.name: m.found() for m in mults})
     res.solver_status, res.verify_time = status, t_verify
@@ -397,24 +415,43 @@ def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -
     return res
 
 
+def _new_frequencies(candidates: np.ndarray, grid: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """The candidates farther than ``tol`` from the grid and from each other."""
+    out: list[float] = []
+    for w in np.sort(candidates):
+        if np.min(np.abs(grid - w)) > tol and (not out or w - out[-1] > tol):
+            out.append(float(w))
+    return np.asarray(out)
+
+
 def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_rounds, verbose, t0,
                    base) -> IQCResult:
     omegas = fd.initial_grid(aug, grid)
     t_build, t_solve, t_verify = time.perf_counter() - t0, 0.0, 0.0
     crossings = np.zeros(0)
     for _ in range(max_rounds):
-        t1 = time.perf_counter()
-        g, grid_cons = fd.grid_problem(aug, terms, omegas, eps)
-        problem = cp.Problem(cp.Minimize(g), [*grid_cons, *cons])
-        t_build += time.perf_counter() - t1
-        status, ts, msg = _solve(problem, solver, options, verbose)
-        t_solve += ts
-        t_build += getattr(problem, "compilation_time", 0.0) or 0.0
-        if g.value is None:
-            return _finish(problem, aug, _outcome(status), msg, t_build, t_solve, base,
+        if solver == IPM:
+            t1 = time.perf_counter()
+            grid_problem = ipm.GridProblem(aug, terms, cons, fd.responses(aug, omegas), eps)
+            t_build += time.perf_counter() - t1
+            out = ipm.solve_grid(grid_problem, verbose=verbose, **(options or {}))
+            t_solve += out.seconds
+            status, gamma2, msg = out.status, out.gamma2, out.message
+            n_var = grid_problem.n_var
+        else:
+            t1 = time.perf_counter()
+            g, grid_cons = fd.grid_problem(aug, terms, omegas, eps)
+            problem = cp.Problem(cp.Minimize(g), [*grid_cons, *cons])
+            t_build += time.perf_counter() - t1
+            status, ts, msg = _solve(problem, solver, options, verbose)
+            t_solve += ts
+            t_build += getattr(problem, "compilation_time", 0.0) or 0.0
+            gamma2 = None if g.value is None else float(g.value)
+            n_var = sum(v.size for v in problem.variables())
+        if gamma2 is None:
+            return _finish(n_var, aug, _outcome(status), msg, t_build, t_solve, base,
                            n_frequencies=len(omegas))
         t1 = time.perf_counter()
-        gamma2 = float(g.value)
         num_terms, problems = _numeric(mults, aug)
         verified_g, lam0, first_crossings = None, None, np.zeros(0)
         for t in _BACKOFF if not problems else ():
@@ -429,11 +466,14 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         t_verify += time.perf_counter() - t1
         if verified_g is not None or problems:
             break
-        new = first_crossings[~np.isin(np.round(first_crossings, 9), np.round(omegas, 9))]
+        new = _new_frequencies(first_crossings, omegas)
+        if verbose:
+            print(f"frequency route: {len(omegas)} frequencies, gamma {math.sqrt(max(gamma2, 0.0)):.6g}, "
+                  f"inequality fails near {np.round(crossings, 4).tolist()}; adding {np.round(new, 4).tolist()}")
         if new.size == 0:
             break
         omegas = np.unique(np.concatenate([omegas, new]))
-    res = _finish(problem, aug, "verified" if verified_g is not None else "unverified", "",
+    res = _finish(n_var, aug, "verified" if verified_g is not None else "unverified", "",
                   t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam0,
                   multipliers={m.name: m.found() for m in mults}, n_frequencies=len(omegas))
     res.solver_status, res.verify_time = status, t_verify

@@ -14,6 +14,8 @@ indefinite storage matrix, so the two routes are equally conservative.
 
 from __future__ import annotations
 
+import weakref
+
 import cvxpy as cp
 import numpy as np
 import scipy.linalg as sla
@@ -23,18 +25,21 @@ from pipeline.iqc.kyp import Augmented, quadratic_form
 
 def responses(aug: Augmented, omegas: np.ndarray) -> np.ndarray:
     """``Phi(e^{iw})``, shape ``(N, nX + nU, nU)``."""
+    omegas = np.asarray(omegas, dtype=float)
     out = np.zeros((len(omegas), aug.dim, aug.sig.nU), dtype=complex)
     out[:, aug.nX:] = np.eye(aug.sig.nU)
-    I = np.eye(aug.nX)
-    for k, w in enumerate(omegas):
-        if aug.nX:
-            out[k, :aug.nX] = np.linalg.solve(np.exp(1j * w) * I - aug.A, aug.B)
+    if aug.nX and len(omegas):
+        for chunk in np.array_split(np.arange(len(omegas)), max(1, len(omegas) // 32)):
+            pencil = np.exp(1j * omegas[chunk])[:, None, None] * np.eye(aug.nX) - aug.A
+            out[chunk, :aug.nX] = np.linalg.solve(pencil, np.broadcast_to(aug.B, (len(chunk), *aug.B.shape)))
     return out
 
 
 def _lambda_max(Q: np.ndarray, phis) -> np.ndarray:
     """``max eig Lambda = max eig Phi^* Q Phi`` at each response ``Phi`` of ``phis``."""
-    return np.array([np.linalg.eigvalsh(p.conj().T @ Q @ p).max() for p in phis])
+    if len(phis) == 0:
+        return np.zeros(0)
+    return np.linalg.eigvalsh(np.conj(np.swapaxes(phis, 1, 2)) @ Q @ phis).max(axis=1)
 
 
 def pencil_eigenvalues(aug: Augmented, Q: np.ndarray) -> np.ndarray:
@@ -67,33 +72,60 @@ def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, n
     z = pencil_eigenvalues(aug, Q)
     dist = np.abs(np.abs(z) - 1.0)
     crossings = np.unique(np.round(np.abs(np.angle(z[dist < tol])), 12))
+    if lam0 >= 0 or crossings.size:
+        return False, crossings, lam0
     # cross-check: Lambda < 0 at a coarse grid and where eigenvalues come close to the circle
-    probe = np.concatenate([np.linspace(0, np.pi, 128), np.abs(np.angle(z[dist < 1e-3]))])
-    worst = _lambda_max(Q, responses(aug, probe)).max()
-    return bool(lam0 < 0 and worst < 0 and crossings.size == 0), crossings, lam0
+    near = np.abs(np.angle(z[dist < 1e-3]))
+    worst = max(_lambda_max(Q, _probe_responses(aug)).max(), _lambda_max(Q, responses(aug, near)).max(initial=-np.inf))
+    return bool(worst < 0), crossings, lam0
+
+
+_PROBE = np.linspace(0.0, np.pi, 128)
+_probe_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _probe_responses(aug: Augmented) -> np.ndarray:
+    """``responses(aug, _PROBE)``, computed once per augmented system (the back-off loop reuses it)."""
+    if aug not in _probe_cache:
+        _probe_cache[aug] = responses(aug, _PROBE)
+    return _probe_cache[aug]
 
 
 def worst_frequencies(aug: Augmented, Q: np.ndarray, crossings: np.ndarray, n: int = 16) -> np.ndarray:
-    """The frequency of largest ``max eig Lambda`` inside each interval between crossings where it is > 0.
+    """Frequencies to add to the grid where the FDI fails: per failing interval, three points.
 
     The crossings bound the intervals where the FDI fails; each interval is sampled at ``n``
-    points and its worst point is returned, with the crossings themselves.
+    points, and where ``max eig Lambda > 0`` its worst point and the midpoints between it and the
+    interval's ends are returned, with the crossings themselves (one round then covers the
+    interval instead of one point of it).
     """
     edges = np.unique(np.concatenate([[0.0, np.pi], crossings]))
+    ws = np.concatenate([np.linspace(lo, hi, n + 2)[1:-1] for lo, hi in zip(edges[:-1], edges[1:])])
+    lam = _lambda_max(Q, responses(aug, ws)).reshape(len(edges) - 1, n)
     out = [crossings]
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        ws = np.linspace(lo, hi, n + 2)[1:-1]
-        lam = _lambda_max(Q, responses(aug, ws))
-        if lam.max() > 0:
-            out.append(ws[[np.argmax(lam)]])
+    for (lo, hi), row, w in zip(zip(edges[:-1], edges[1:]), lam, ws.reshape(len(edges) - 1, n)):
+        if row.max() > 0:
+            worst = w[np.argmax(row)]
+            out.append([worst, 0.5 * (lo + worst), 0.5 * (worst + hi)])
     return np.unique(np.concatenate(out))
 
 
 def initial_grid(aug: Augmented, n: int) -> np.ndarray:
-    """``n`` uniform frequencies in ``[0, pi]`` plus the angles of lightly damped poles."""
+    """``n`` frequencies in ``[0, pi]``, half uniform and half log-spaced, and the lightly damped poles.
+
+    The log-spaced half starts at half the slowest pole's bandwidth ``1 - |p|`` (at most 1e-3),
+    so that slow modes (on the UAS sampled at 50 Hz, poles at 0.998) are resolved. Every pole
+    with ``|p| > 0.8`` adds its angle, and those with ``|p| > 0.95`` the angles one bandwidth
+    either side, between which their peak lies.
+    """
     poles = np.linalg.eigvals(aug.A) if aug.nX else np.zeros(0)
-    res = np.abs(np.angle(poles[np.abs(poles) > 0.8]))
-    return np.unique(np.concatenate([np.linspace(0.0, np.pi, n), res]))
+    damped = poles[np.abs(poles) > 0.8]
+    angle, width = np.abs(np.angle(damped)), 1.0 - np.abs(damped)
+    sharp = width < 0.05
+    lowest = min([1e-3, *(0.5 * width[width > 0])])
+    grid = np.concatenate([np.linspace(0.0, np.pi, n - n // 2), np.geomspace(lowest, np.pi, n // 2),
+                           angle, angle[sharp] - width[sharp], angle[sharp] + width[sharp]])
+    return np.unique(np.round(np.clip(grid, 0.0, np.pi), 9))
 
 
 def grid_problem(aug: Augmented, terms, omegas: np.ndarray, eps: float):

@@ -1,0 +1,409 @@
+"""A structure-exploiting primal-dual interior-point method for the gridded IQC SDP (solver ``"IPM"``).
+
+The grid problem of :mod:`pipeline.iqc.frequency` is ``min gamma^2`` subject to, at every grid
+frequency ``w_k``, ``Lambda_k(x) = Phi_k^* Q0 Phi_k + sum_i Y_ki^* M_i(x) Y_ki - gamma^2 Y_kd^* Y_kd
+< 0`` with ``Y_ki = F_i Phi_k`` (complex ``nz_i x nU``) and the multipliers ``M_i(x)`` affine in the
+decision vector ``x``, plus the multipliers' own small LMIs and linear inequalities: an SDP
+``min c'x`` s.t. ``S_j = B_j + A_j(x) >= 0`` for every block j. A general solver sees each
+``Lambda_k`` as a dense cone whose constraint matrix couples every entry to every variable.
+Here the Schur complement of the HKM direction (Helmberg, Rendl, Vanderbei and Wolkowicz 1996;
+Kojima, Shindoh and Hara 1997), ``H_ab = sum_k Re tr(A_a S^-1 A_b Z)``, is assembled through the
+low-rank structure ``A_a = Y^* M_a Y``:
+
+``H_ab = Re tr(M_a U M_b V)``,  ``U = Y S^-1 Y^*``,  ``V = Y Z Y^*``,
+
+so that for two terms ``i, j`` the block is ``H_ij = J_i' K_ij J_j`` with
+``K_ij[(p,q),(r,s)] = sum_k Re(U_ij[q,r] conj(V_ij[p,s]))``, one real matrix product of the
+stacked ``[Re U_ij; Im U_ij]`` and ``[Re V_ij; Im V_ij]`` per pair of terms (``J_i`` maps x to
+the entries of ``M_i``). A Newton step costs a few products per pair of terms, linear in the
+number of frequencies and independent of the plant's state dimension. Infeasible start and
+Mehrotra's predictor-corrector (as in SDPT3, Toh, Todd and Tutuncu 1999); a grid problem whose
+primal residual does not vanish is reported as infeasible.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+from pipeline.iqc.kyp import Augmented
+
+
+class Parametrisation:
+    """Reduced coordinates of cvxpy variables and the affine maps of expressions over them.
+
+    A symmetric ``n x n`` variable counts ``n (n + 1) / 2`` coordinates (its upper triangle).
+    """
+
+    def __init__(self, variables: list[cp.Variable]) -> None:
+        for v in variables:
+            extra = sorted(k for k, on in v.attributes.items() if on and k != "symmetric")
+            if extra:
+                raise TypeError(f"variable {v.name()} has attributes {extra}; the IPM solver takes plain "
+                                f"or symmetric variables (state constraints explicitly)")
+        self.variables = variables
+        maps, start, self._slices = [], 0, []
+        for v in variables:
+            P = _reduction(v)
+            maps.append(P)
+            self._slices.append(slice(start, start + P.shape[1]))
+            start += P.shape[1]
+        self.size = start
+        self._P = {id(v): (P, sl) for v, P, sl in zip(variables, maps, self._slices)}
+
+    def affine(self, expr, n_columns: int) -> tuple[sp.csr_matrix, np.ndarray]:
+        """``vec(expr(x)) = J x + offset`` (row-major entries; exact for affine expressions).
+
+        ``J`` has ``n_columns >= size`` columns (the trailing ones zero).
+        """
+        self.assign(np.zeros(self.size))
+        shape = expr.shape if expr.shape else (1,)
+        n_entries = int(np.prod(shape))
+        offset = np.asarray(expr.value, dtype=float).reshape(shape, order="F")
+        grads = expr.grad
+        J = sp.csr_matrix((n_entries, n_columns))
+        for v in expr.variables():
+            P, sl = self._P[id(v)]
+            # cvxpy: grad[v] is (v.size, expr.size) over column-major entries
+            Jv = sp.csr_matrix(grads[v]).T @ P
+            Jv = _to_row_major(sp.csr_matrix(Jv), shape)
+            J = J + sp.hstack([sp.csr_matrix((n_entries, sl.start)), Jv,
+                               sp.csr_matrix((n_entries, n_columns - sl.stop))], format="csr")
+        return J.tocsr(), offset.reshape(-1)
+
+    def assign(self, x: np.ndarray) -> None:
+        """Set every cvxpy variable's value from the reduced coordinates ``x``."""
+        for v, sl in zip(self.variables, self._slices):
+            P, _ = self._P[id(v)]
+            v.value = (P @ x[sl]).reshape(v.shape if v.shape else (), order="F")
+
+
+def _reduction(v: cp.Variable) -> sp.csr_matrix:
+    """Column-major entries of ``v`` from its reduced coordinates (upper triangle if symmetric)."""
+    if v.attributes.get("symmetric"):
+        n = v.shape[0]
+        iu, ju = np.triu_indices(n)
+        rows = np.concatenate([iu + n * ju, ju + n * iu])
+        cols = np.concatenate([np.arange(len(iu))] * 2)
+        P = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n * n, len(iu)))
+        P.data[:] = 1.0        # diagonal entries were summed twice
+        return P
+    return sp.identity(max(v.size, 1), format="csr")
+
+
+def _to_row_major(J: sp.csr_matrix, shape) -> sp.csr_matrix:
+    if len(shape) < 2:
+        return J
+    r, c = shape
+    perm = np.arange(r * c).reshape((r, c), order="F").reshape(-1)   # row-major position -> F index
+    return J[perm]
+
+
+def _symmetrised(J: sp.csr_matrix, offset: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    perm = np.arange(n * n).reshape(n, n).T.reshape(-1)
+    return ((J + J[perm]) * 0.5).tocsr(), 0.5 * (offset + offset[perm])
+
+
+@dataclass
+class _Term:
+    """``Y^* M Y`` with ``vec M = J x`` (row-major entries); ``J`` restricted to the columns ``cols``."""
+
+    Y: np.ndarray         # (K, nz, n)
+    J: sp.csr_matrix      # (nz * nz, len(cols))
+    cols: np.ndarray
+
+    @property
+    def nz(self) -> int:
+        return self.Y.shape[1]
+
+
+def _term(Y: np.ndarray, J: sp.csr_matrix) -> _Term:
+    cols = np.unique(J.indices)
+    return _Term(Y, J[:, cols].tocsr(), cols)
+
+
+def _herm(A: np.ndarray) -> np.ndarray:
+    return 0.5 * (A + np.conj(np.swapaxes(A, -1, -2)))
+
+
+def _sandwich(Y: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``Y_k^* M Y_k`` for every k."""
+    return np.conj(np.swapaxes(Y, 1, 2)) @ (M @ Y)
+
+
+class _Block:
+    """LMIs ``S_k = base_k + sign sum_i Y_ki^* M_i(x) Y_ki >= 0``, k = 1..K, all of one size."""
+
+    def __init__(self, base: np.ndarray, sign: float, terms: list[_Term]) -> None:
+        self.base, self.sign, self.terms = _herm(base), sign, terms
+        self.Yall = np.concatenate([t.Y for t in terms], axis=1)
+        self.Yall_h = np.conj(np.swapaxes(self.Yall, 1, 2))
+        edges = np.cumsum([0] + [t.nz for t in terms])
+        self.slices = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+    @property
+    def nu(self) -> int:
+        return self.base.shape[0] * self.base.shape[1]
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """``A(x) = sign sum_i Y^* M_i(x) Y`` (no base)."""
+        out = np.zeros_like(self.base)
+        for t in self.terms:
+            out += _sandwich(t.Y, (t.J @ x[t.cols]).reshape(t.nz, t.nz))
+        return self.sign * out
+
+    def adjoint(self, R: np.ndarray, n_var: int) -> np.ndarray:
+        """``A*(R)_a = sum_k Re tr(A_a R_k)``."""
+        out = np.zeros(n_var)
+        for t in self.terms:
+            Wr = (t.Y @ R @ np.conj(np.swapaxes(t.Y, 1, 2))).real.sum(axis=0)
+            out[t.cols] += self.sign * (t.J.T @ (0.5 * (Wr + Wr.T)).reshape(-1))
+        return out
+
+    def schur(self, Sinv: np.ndarray, Z: np.ndarray, H: np.ndarray) -> None:
+        """Add ``sum_k Re tr(A_a S^-1 A_b Z)`` to H (module docstring)."""
+        U = self.Yall @ Sinv @ self.Yall_h
+        V = self.Yall @ Z @ self.Yall_h
+        for i, ti in enumerate(self.terms):
+            for j in range(i + 1):
+                tj = self.terms[j]
+                Hij = _pair(U[:, self.slices[i], self.slices[j]], V[:, self.slices[i], self.slices[j]], ti, tj)
+                if i == j:
+                    H[np.ix_(ti.cols, ti.cols)] += 0.5 * (Hij + Hij.T)
+                else:
+                    H[np.ix_(ti.cols, tj.cols)] += Hij
+                    H[np.ix_(tj.cols, ti.cols)] += Hij.T
+
+
+def _pair(Uij: np.ndarray, Vij: np.ndarray, ti: _Term, tj: _Term, chunk_bytes: float = 64e6) -> np.ndarray:
+    """``J_i' K_ij J_j`` with ``K[(p,q),(r,s)] = sum_k Re(U[q,r] conj(V[p,s]))``.
+
+    ``K`` is formed a few rows p at a time (at most ``chunk_bytes`` each), so that a large block
+    (``nz = 80``: K has 41 M entries) needs no more memory than a small one.
+    """
+    K, ni, nj = Uij.shape
+    XU = np.concatenate([Uij.real, Uij.imag], axis=0).reshape(2 * K, ni * nj)
+    XV = np.concatenate([Vij.real, Vij.imag], axis=0).reshape(2 * K, ni, nj)
+    rows = max(1, int(chunk_bytes // (8 * ni * nj * nj)))
+    left = np.zeros((len(ti.cols), nj * nj))
+    Jt = ti.J.T.tocsc()                                             # (n_i, ni^2), columns (p, q)
+    for p0 in range(0, ni, rows):
+        p1 = min(ni, p0 + rows)
+        Zm = XU.T @ XV[:, p0:p1].reshape(2 * K, -1)                 # [(q,r), (p,s)] for p in chunk
+        Kc = Zm.reshape(ni, nj, p1 - p0, nj).transpose(2, 0, 1, 3).reshape((p1 - p0) * ni, nj * nj)
+        left += Jt[:, p0 * ni:p1 * ni] @ Kc
+    return (tj.J.T @ left.T).T
+
+
+def _inverse_factor(S: np.ndarray) -> np.ndarray:
+    """``L^-1`` for the Cholesky factors ``S_k = L_k L_k^*``."""
+    return np.linalg.inv(np.linalg.cholesky(S))
+
+
+def _max_step(Li: np.ndarray, dS: np.ndarray) -> float:
+    """Largest ``alpha`` with ``S + alpha dS >= 0`` for every block k, from ``Li = L^-1`` of S."""
+    lam = np.linalg.eigvalsh(_herm(Li @ dS @ np.conj(np.swapaxes(Li, 1, 2)))).min()
+    return np.inf if lam >= 0 else -1.0 / lam
+
+
+def _positive_update(S: list[np.ndarray], dS: list[np.ndarray], alpha: float):
+    """``S + alpha dS``, alpha shrunk until every block has a Cholesky factor (rounding near the boundary)."""
+    for _ in range(30):
+        new = [_herm(Si + alpha * d) for Si, d in zip(S, dS)]
+        try:
+            for Si in new:
+                np.linalg.cholesky(Si)
+            return new, alpha
+        except np.linalg.LinAlgError:
+            alpha *= 0.8
+    return S, 0.0
+
+
+def _ratio(v: np.ndarray, dv: np.ndarray) -> float:
+    """Largest ``alpha`` with ``v + alpha dv >= 0`` (``v > 0``)."""
+    neg = dv < 0
+    return float(np.min(-v[neg] / dv[neg])) if np.any(neg) else np.inf
+
+
+@dataclass
+class IPMResult:
+    """Outcome of :func:`solve_grid`: ``status`` is "optimal", "infeasible" or "stalled"."""
+
+    status: str
+    x: np.ndarray | None
+    gamma2: float | None
+    iterations: int
+    seconds: float
+    message: str = ""
+
+
+class GridProblem:
+    """The gridded IQC SDP of one frequency grid, ``min gamma2`` over blocks ``S_j = B_j + A_j(x) >= 0``.
+
+    Decision vector: the multipliers' reduced coordinates (:class:`Parametrisation`), then gamma2.
+    """
+
+    def __init__(self, aug: Augmented, terms, constraints, phis: np.ndarray, eps: float) -> None:
+        self.par = par = Parametrisation(_variables(terms, constraints))
+        self.n_var = n = par.size + 1
+        Fy, Fd = aug.perf()
+        # Lambda_k + eps I <= 0 (the margin on the free inputs, as the cvxpy grid problem)
+        base = -(np.conj(np.swapaxes(phis, 1, 2)) @ (Fy.T @ Fy) @ phis) - eps * np.eye(aug.sig.nU)
+        fterms = []
+        for F, M in terms:
+            J, off = _symmetrised(*par.affine(M, n), F.shape[0])
+            Y = F @ phis
+            base -= _sandwich(Y, off.reshape(F.shape[0], F.shape[0]))
+            fterms.append(_term(Y, J))
+        nd = Fd.shape[0]
+        Jg = sp.csr_matrix((-np.eye(nd).reshape(-1), (np.arange(nd * nd), np.full(nd * nd, par.size))),
+                           shape=(nd * nd, n))
+        fterms.append(_term(Fd @ phis, Jg.tocsr()))
+        self.blocks = [_Block(base, -1.0, fterms)]            # -Lambda_k >= 0
+        a0, G = [], []
+        for con in constraints:
+            if isinstance(con, cp.constraints.PSD):
+                m = con.args[0].shape[0]
+                J, off = _symmetrised(*par.affine(con.args[0], n), m)
+                self.blocks.append(_Block(off.reshape(1, m, m).astype(complex), 1.0,
+                                          [_term(np.eye(m, dtype=complex)[None], J)]))
+            elif isinstance(con, cp.constraints.Inequality):
+                J, off = par.affine(con.expr, n)               # expr <= 0
+                a0.append(-off)
+                G.append(-J)
+            else:
+                raise TypeError(f"the IPM solver does not handle {type(con).__name__} constraints")
+        self.a0 = np.concatenate(a0) if a0 else np.zeros(0)
+        self.G = sp.vstack(G, format="csr") if G else sp.csr_matrix((0, n))
+        self.c = np.zeros(n)
+        self.c[par.size] = 1.0
+        self.nu = sum(b.nu for b in self.blocks) + len(self.a0)
+
+
+def _variables(terms, constraints) -> list[cp.Variable]:
+    seen, out = set(), []
+    for expr in [M for _, M in terms] + [c.args[0] if isinstance(c, cp.constraints.PSD) else c.expr
+                                          for c in constraints]:
+        for v in expr.variables():
+            if id(v) not in seen:
+                seen.add(id(v))
+                out.append(v)
+    return out
+
+
+def _solve_spd(H: np.ndarray):
+    """A solver for ``H d = r``: Jacobi-scaled Cholesky, regularised if H is numerically singular."""
+    scale = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    Hs = H / scale[:, None] / scale[None, :]
+    for reg in (1e-13, 1e-10, 1e-7):
+        try:
+            fac = sla.cho_factor(Hs + reg * np.eye(len(Hs)), check_finite=False)
+            return lambda rhs: sla.cho_solve(fac, rhs / scale, check_finite=False) / scale
+        except np.linalg.LinAlgError:
+            continue
+    lam, V = np.linalg.eigh(Hs)
+    lam = np.maximum(lam, 1e-12 * max(lam.max(), 1e-300))
+    return lambda rhs: (V @ ((V.T @ (rhs / scale)) / lam)) / scale
+
+
+def solve_grid(problem: GridProblem, tol: float = 1e-7,
+               max_iterations: int = 80, stall: int = 10, verbose: bool = False) -> IPMResult:
+    """Mehrotra predictor-corrector from an infeasible start; cvxpy variables are assigned.
+
+    Stops when the primal residual is below ``tol`` and either the relative duality gap is below
+    ``tol`` with a dual residual below 1e-6, or the gap (below ``1000 tol``) has stopped halving
+    over three iterations; reports "infeasible" when the primal residual has not shrunk by 10 %
+    over ``stall`` iterations.
+    """
+    start = time.perf_counter()
+    P, n = problem, problem.n_var
+    x = np.zeros(n)
+    scale_p = max(10.0, max(np.abs(b.base).max() for b in P.blocks), np.abs(P.a0).max(initial=0.0))
+    S = [scale_p * np.broadcast_to(np.eye(b.base.shape[1]), b.base.shape).astype(complex) for b in P.blocks]
+    Z = [np.broadcast_to(np.eye(b.base.shape[1]), b.base.shape).astype(complex) * 10.0 for b in P.blocks]
+    s = np.full(len(P.a0), scale_p)
+    z = np.full(len(P.a0), 10.0)
+    norm_b = 1.0 + max(np.linalg.norm(b.base) for b in P.blocks)
+    gaps, history = [], []
+    for it in range(1, max_iterations + 1):
+        Ax = [b.base + b.apply(x) for b in P.blocks]
+        rp = [Si - Ai for Si, Ai in zip(S, Ax)]                      # S - B - A(x)
+        rp_s = s - P.a0 - P.G @ x
+        rd = P.c - sum(b.adjoint(Zi, n) for b, Zi in zip(P.blocks, Z)) - P.G.T @ z
+        mu = (sum(np.einsum("kij,kji->", Si, Zi).real for Si, Zi in zip(S, Z)) + s @ z) / P.nu
+        obj = x[-1]
+        gap = mu * P.nu / (1.0 + abs(obj))
+        res_p = max(max(np.linalg.norm(r) for r in rp), np.linalg.norm(rp_s, np.inf) if len(s) else 0.0) / norm_b
+        res_d = np.linalg.norm(rd) / (1.0 + np.linalg.norm(P.c))
+        if verbose:
+            print(f"ipm {it:3d} gamma2 {obj:.10g} gap {gap:.2e} res_p {res_p:.2e} res_d {res_d:.2e}")
+        history.append(res_p)
+        if it > stall and res_p > 1e-6 and res_p > 0.9 * history[-1 - stall]:
+            return _done(P, "infeasible", None, it, start,
+                         f"the primal residual stopped decreasing at {res_p:.2e} (from "
+                         f"{history[0]:.2e}): the grid LMIs appear infeasible")
+        gaps.append(gap)
+        # near the optimum the Schur complement is ill-conditioned and the gap and the dual
+        # residual floor; the primal point, which is all that is verified, no longer moves then
+        stagnant = len(gaps) > 3 and gap > 0.5 * gaps[-4] and gap < 1e3 * tol
+        if res_p < tol and ((gap < tol and res_d < 1e-6) or stagnant):
+            return _done(P, "optimal", x, it, start, f"relative gap {gap:.1e}, dual residual {res_d:.1e}")
+        LiS = [_inverse_factor(Si) for Si in S]
+        LiZ = [_inverse_factor(Zi) for Zi in Z]
+        Sinv = [_herm(np.conj(np.swapaxes(Li, 1, 2)) @ Li) for Li in LiS]
+        H = np.zeros((n, n))
+        for b, Si, Zi in zip(P.blocks, Sinv, Z):
+            b.schur(Si, Zi, H)
+        if len(s):
+            H += (P.G.T @ sp.diags(z / s) @ P.G).toarray()
+        solve = _solve_spd(H)
+
+        def direction(sigma_mu, corr=None):
+            # dZ = sigma mu S^-1 - Z - S^-1 dS Z (- S^-1 dS_a dZ_a), dS = A(dx) - rp
+            R = [sigma_mu * Si - Zi + Si @ r @ Zi for Si, Zi, r in zip(Sinv, Z, rp)]
+            r_s = sigma_mu / s - z + z * rp_s / s
+            if corr is not None:
+                R = [Ri - Si @ c1 @ c2 for Ri, Si, (c1, c2) in zip(R, Sinv, corr[0])]
+                r_s = r_s - corr[1] / s
+            rhs = sum(b.adjoint(Ri, n) for b, Ri in zip(P.blocks, R)) + P.G.T @ r_s - rd
+            dx = solve(rhs)
+            dS = [b.apply(dx) - r for b, r in zip(P.blocks, rp)]
+            dZ = [_herm(sigma_mu * Si - Zi - Si @ d @ Zi - (0 if corr is None else Si @ c1 @ c2))
+                  for Si, Zi, d, (c1, c2) in zip(Sinv, Z, dS, corr[0] if corr else [(0, 0)] * len(S))]
+            ds = P.G @ dx - rp_s
+            dz = (sigma_mu - z * ds - s * z - (0 if corr is None else corr[1])) / s
+            return dx, dS, dZ, ds, dz
+
+        def steps(dS, dZ, ds, dz):
+            ap = min([_max_step(Li, d) for Li, d in zip(LiS, dS)] + [_ratio(s, ds)])
+            ad = min([_max_step(Li, d) for Li, d in zip(LiZ, dZ)] + [_ratio(z, dz)])
+            return min(1.0, 0.95 * ap), min(1.0, 0.95 * ad)
+
+        dx, dS, dZ, ds, dz = direction(0.0)
+        ap, ad = steps(dS, dZ, ds, dz)
+        mu_aff = (sum(np.einsum("kij,kji->", Si + ap * a, Zi + ad * b).real
+                      for Si, a, Zi, b in zip(S, dS, Z, dZ)) + (s + ap * ds) @ (z + ad * dz)) / P.nu
+        sigma = min(1.0, (mu_aff / mu) ** 3)
+        dx, dS, dZ, ds, dz = direction(sigma * mu, ([(a, b) for a, b in zip(dS, dZ)], ds * dz))
+        ap, ad = steps(dS, dZ, ds, dz)
+        S_new, ap = _positive_update(S, dS, ap)
+        Z_new, ad = _positive_update(Z, dZ, ad)
+        x, S, s = x + ap * dx, S_new, s + ap * ds
+        Z, z = Z_new, z + ad * dz
+    status = "infeasible" if res_p > 1e-6 else "stalled"
+    msg = (f"the primal residual {res_p:.2e} did not vanish in {max_iterations} iterations: the grid "
+           f"LMIs appear infeasible" if status == "infeasible" else
+           f"relative gap {gap:.2e}, dual residual {res_d:.2e} after {max_iterations} iterations")
+    return _done(P, status, x if status == "stalled" else None, max_iterations, start, msg)
+
+
+def _done(P: GridProblem, status: str, x, iterations: int, start: float, message: str = "") -> IPMResult:
+    if x is not None:
+        P.par.assign(x[:-1])
+    return IPMResult(status, None if x is None else x[:-1].copy(), None if x is None else float(x[-1]),
+                     iterations, time.perf_counter() - start, message)

@@ -1,0 +1,126 @@
+"""Tests of pipeline.iqc.ipm, the structure-exploiting interior-point method of the frequency route."""
+
+from __future__ import annotations
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from lftgym import LFT, StateSpace
+from lftgym.errors import ConfigError
+from pipeline.iqc import SLTV, BandedWhite, NormBounded, analyze, hinf_norm
+from pipeline.iqc import frequency as fd
+from pipeline.iqc import ipm
+from pipeline.iqc.analysis import assemble
+from pipeline.iqc.examples import random_lft
+
+
+def _problem():
+    lft = random_lft(3, {"a": 2, "b": 1, "E": 2}, 3, 2, seed=4)
+    unc = {"a": SLTV((-1, 1), rate=0.3), "b": SLTV((-0.5, 1.0)), "E": NormBounded(0.2, shape=(2, 1))}
+    signals = [BandedWhite(channels=[2])]
+    return lft, unc, signals
+
+
+def test_affine_maps_reproduce_the_cvxpy_expressions():
+    lft, unc, signals = _problem()
+    aug, mults, terms, cons = assemble(lft, unc, signals=signals)
+    par = ipm.Parametrisation(ipm._variables(terms, cons))
+    rng = np.random.default_rng(0)
+    maps = [(M, par.affine(M, par.size)) for _, M in terms]
+    x = rng.standard_normal(par.size)
+    par.assign(x)
+    for M, (J, off) in maps:
+        assert np.allclose(M.value.reshape(-1), J @ x + off, atol=1e-12)
+    # symmetric variables are parametrised by their upper triangle
+    D = next(v for v in par.variables if v.attributes.get("symmetric"))
+    assert np.allclose(D.value, D.value.T)
+
+
+def test_structured_schur_complement_equals_the_dense_formula():
+    lft, unc, signals = _problem()
+    aug, mults, terms, cons = assemble(lft, unc, signals=signals)
+    phis = fd.responses(aug, np.array([0.0, 0.7, 2.1]))
+    P = ipm.GridProblem(aug, terms, cons, phis, 1e-6)
+    block = P.blocks[0]
+    rng = np.random.default_rng(1)
+    n, K = block.base.shape[1], block.base.shape[0]
+
+    def spd():
+        X = rng.standard_normal((K, n, n)) + 1j * rng.standard_normal((K, n, n))
+        return X @ np.conj(np.swapaxes(X, 1, 2)) + np.eye(n)
+
+    S, Z = spd(), spd()
+    Sinv = np.linalg.inv(S)
+    H = np.zeros((P.n_var, P.n_var))
+    block.schur(Sinv, Z, H)
+    A = [block.apply(e) for e in np.eye(P.n_var)]           # A_a for every coordinate
+    dense = np.array([[sum(np.trace(A[a][k] @ Sinv[k] @ A[b][k] @ Z[k]).real for k in range(K))
+                       for b in range(P.n_var)] for a in range(P.n_var)])
+    assert np.allclose(H, dense, rtol=1e-10, atol=1e-10 * np.abs(dense).max())
+    U = block.Yall @ Sinv @ block.Yall_h
+    V = block.Yall @ Z @ block.Yall_h
+    t0, sl = block.terms[0], block.slices[0]
+    whole = ipm._pair(U[:, sl, sl], V[:, sl, sl], t0, t0)
+    assert np.allclose(ipm._pair(U[:, sl, sl], V[:, sl, sl], t0, t0, chunk_bytes=1.0), whole, rtol=1e-12)
+    R = rng.standard_normal((K, n, n))
+    adj = block.adjoint(R, P.n_var)
+    assert np.allclose(adj, [sum(np.trace(A[a][k] @ R[k]).real for k in range(K)) for a in range(P.n_var)])
+
+
+def test_ipm_matches_clarabel_on_the_grid_and_is_verified():
+    lft, unc, signals = _problem()
+    ref = analyze(lft, unc, solver="CLARABEL", signals=signals, method="frequency")
+    res = analyze(lft, unc, solver="IPM", signals=signals, method="frequency")
+    assert ref.verified and res.verified
+    assert res.gamma_solver == pytest.approx(ref.gamma_solver, rel=1e-5)
+    assert res.gamma == pytest.approx(ref.gamma, rel=1e-3)
+
+
+def test_ipm_without_uncertainty_gives_hinf_norm():
+    lft = random_lft(4, {}, 2, 2, seed=0)
+    p = lft.partition()
+    res = analyze(lft, {}, solver="IPM", method="frequency")
+    assert res.verified
+    assert res.gamma == pytest.approx(hinf_norm(StateSpace(p["xx"], p["xu"], p["yx"], p["yu"], 1.0))[0], rel=1e-4)
+
+
+def test_ipm_static_gain_plus_norm_bounded_is_exact():
+    lft = LFT(np.array([[0.0, 1.0], [1.0, 2.0]]), 0, {"E": 1}, 1, 1, dt=1.0)
+    res = analyze(lft, {"E": NormBounded(0.5)}, solver="IPM", method="frequency")
+    assert res.verified and res.gamma == pytest.approx(2.5, rel=1e-4)
+
+
+def test_ipm_reports_infeasible_and_exact_gain():
+    lft = LFT(np.array([[0.5, 1.0, 1.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), 1, {"r": 1}, 1, 1, dt=1.0)
+    bad = analyze(lft, {"r": SLTV((-0.8, 0.8))}, solver="IPM", method="frequency")
+    assert bad.status == "infeasible" and bad.gamma is None and not bad.verified
+    ok = analyze(lft, {"r": SLTV((-0.3, 0.3))}, solver="IPM", method="frequency")
+    assert ok.verified and ok.gamma == pytest.approx(5.0, rel=1e-5)
+
+
+def test_ipm_needs_the_frequency_route():
+    lft = random_lft(2, {}, 1, 1, seed=0)
+    with pytest.raises(ConfigError, match="frequency route"):
+        analyze(lft, {}, solver="IPM", method="kyp")
+
+
+def test_unknown_constraint_kind_is_refused():
+    lft = random_lft(2, {}, 1, 1, seed=0)
+    aug, _, terms, _ = assemble(lft, {})
+    x = cp.Variable()
+    with pytest.raises(TypeError, match="does not handle"):
+        ipm.GridProblem(aug, terms, [x == 1], fd.responses(aug, np.array([0.0])), 1e-6)
+    assert math.isfinite(ipm.solve_grid(ipm.GridProblem(aug, terms, [], fd.responses(aug, np.array([0.0, 1.0])),
+                                                        1e-6)).gamma2)
+
+
+def test_slow_pole_gain_is_not_inflated_by_the_margin():
+    # x(k+1) = 0.999 x + u, y = x: gain 1000 at w = 0, where |(zI - A)^-1 B| = 1000 as well; a margin
+    # on the states instead of the free inputs would add eps * 1000^2 to the normalised gamma^2
+    lft = LFT(np.array([[0.999, 1.0], [1.0, 0.0]]), 1, {}, 1, 1, dt=1.0)
+    for eps in (1e-6, 1e-4):
+        res = analyze(lft, {}, solver="IPM", method="frequency", eps=eps)
+        assert res.verified and res.gamma == pytest.approx(1000.0, rel=1e-4)
