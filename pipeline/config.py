@@ -150,7 +150,7 @@ class IQCConfig:
     """"IPM" (pipeline.iqc.ipm: the frequency route's grid SDP solved with its structure) or any
     installed cvxpy SDP solver ("SCS", "CLARABEL"; these did not finish the m >= 1 analyses of the
     UAS within 150 s)."""
-    timeout_s: float | None = 150.0
+    timeout_s: float | None = 300.0
     """Wall-clock limit of one analysis (s; it runs in a child process): past it the stage records
     status "timeout" and no gamma. None: no limit."""
     ms: list[int] | None = None

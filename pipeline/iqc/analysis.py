@@ -453,7 +453,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
                            n_frequencies=len(omegas))
         t1 = time.perf_counter()
         num_terms, problems = _numeric(mults, aug)
-        verified_g, lam0, first_crossings = None, None, np.zeros(0)
+        verified_g, lam0 = None, None
         for t in _BACKOFF if not problems else ():
             g_try = gamma2 * (1 + t) + t
             Q = fd.numeric_Q(aug, num_terms, g_try, 0.0)
@@ -461,14 +461,15 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
             if ok:
                 verified_g = g_try
                 break
-            if t == 0.0:
-                first_crossings = fd.worst_frequencies(aug, Q, crossings)
-        t_verify += time.perf_counter() - t1
         if verified_g is not None or problems:
+            t_verify += time.perf_counter() - t1
             break
-        new = _new_frequencies(first_crossings, omegas)
+        # refine where the inequality fails even at the largest back-off: where the multipliers
+        # themselves, not gamma, are wrong between the grid points
+        new = _new_frequencies(fd.worst_frequencies(aug, Q, crossings), omegas)
+        t_verify += time.perf_counter() - t1
         if verbose:
-            print(f"frequency route: {len(omegas)} frequencies, gamma {math.sqrt(max(gamma2, 0.0)):.6g}, "
+            print(f"frequency route: {len(omegas)} frequencies, normalised gamma {math.sqrt(max(gamma2, 0.0)):.6g}, "
                   f"inequality fails near {np.round(crossings, 4).tolist()}; adding {np.round(new, 4).tolist()}")
         if new.size == 0:
             break

@@ -111,21 +111,25 @@ def worst_frequencies(aug: Augmented, Q: np.ndarray, crossings: np.ndarray, n: i
 
 
 def initial_grid(aug: Augmented, n: int) -> np.ndarray:
-    """``n`` frequencies in ``[0, pi]``, half uniform and half log-spaced, and the lightly damped poles.
+    """``n`` frequencies in ``[0, pi]`` and the lightly damped poles.
 
-    The log-spaced half starts at half the slowest pole's bandwidth ``1 - |p|`` (at most 1e-3),
-    so that slow modes (on the UAS sampled at 50 Hz, poles at 0.998) are resolved. Every pole
-    with ``|p| > 0.8`` adds its angle, and those with ``|p| > 0.95`` the angles one bandwidth
-    either side, between which their peak lies.
+    Every pole with ``|p| > 0.8`` adds its angle. If some pole is slow or lightly damped
+    (bandwidth ``1 - |p| < 0.05``: on the UAS sampled at 50 Hz, poles at 0.998), half of the ``n``
+    points are log-spaced from half the smallest such bandwidth, where the slow modes live, and
+    each such pole adds the angles one bandwidth either side, between which its peak lies;
+    otherwise the ``n`` points are uniform.
     """
     poles = np.linalg.eigvals(aug.A) if aug.nX else np.zeros(0)
     damped = poles[np.abs(poles) > 0.8]
     angle, width = np.abs(np.angle(damped)), 1.0 - np.abs(damped)
     sharp = width < 0.05
-    lowest = min([1e-3, *(0.5 * width[width > 0])])
-    grid = np.concatenate([np.linspace(0.0, np.pi, n - n // 2), np.geomspace(lowest, np.pi, n // 2),
-                           angle, angle[sharp] - width[sharp], angle[sharp] + width[sharp]])
-    return np.unique(np.round(np.clip(grid, 0.0, np.pi), 9))
+    parts = [angle, angle[sharp] - width[sharp], angle[sharp] + width[sharp]]
+    if np.any(sharp):
+        lowest = max(1e-6, 0.5 * width[sharp].min())
+        parts += [np.linspace(0.0, np.pi, n - n // 2), np.geomspace(lowest, np.pi, n // 2)]
+    else:
+        parts.append(np.linspace(0.0, np.pi, n))
+    return np.unique(np.round(np.clip(np.concatenate(parts), 0.0, np.pi), 9))
 
 
 def grid_problem(aug: Augmented, terms, omegas: np.ndarray, eps: float):
