@@ -206,6 +206,14 @@ class Study:
         for m in analysed:
             beta = _beta(errors[m])                # the larger of the agent and MC bounds
             for label, with_error in (("nominal", False), ("error", True)):
+                if with_error and iqc[(m, "nominal")]["status"] == "infeasible":
+                    # on theta_E = 0 the LMI with Delta_E bounds the one without from above, so
+                    # multipliers that worked with Delta_E would work without it
+                    iqc[(m, label)] = {"gamma": None, "verified": False, "status": "infeasible", "lmi_dim": None,
+                                       "seconds": 0.0, "beta": beta, "message": "implied by the analysis "
+                                       "without Delta_E: adding Delta_E only enlarges the uncertainty set"}
+                    log.info("stage iqc-m%s-error: infeasible, implied by iqc-m%s-nominal", m, m)
+                    continue
                 try:
                     iqc[(m, label)], _ = self._stage(
                         f"iqc-m{m}-{label}", {**iqc_settings, "beta": beta if with_error else None},

@@ -84,7 +84,8 @@ def test_ipm_without_uncertainty_gives_hinf_norm():
     p = lft.partition()
     res = analyze(lft, {}, solver="IPM", method="frequency")
     assert res.verified
-    assert res.gamma == pytest.approx(hinf_norm(StateSpace(p["xx"], p["xu"], p["yx"], p["yu"], 1.0))[0], rel=1e-4)
+    nominal = StateSpace(p["xx"], p["xu"], p["yx"], p["yu"], 1.0)
+    assert res.gamma == pytest.approx(hinf_norm(nominal)[0], rel=1e-4)
 
 
 def test_ipm_static_gain_plus_norm_bounded_is_exact():
@@ -113,8 +114,8 @@ def test_unknown_constraint_kind_is_refused():
     x = cp.Variable()
     with pytest.raises(TypeError, match="does not handle"):
         ipm.GridProblem(aug, terms, [x == 1], fd.responses(aug, np.array([0.0])), 1e-6)
-    assert math.isfinite(ipm.solve_grid(ipm.GridProblem(aug, terms, [], fd.responses(aug, np.array([0.0, 1.0])),
-                                                        1e-6)).gamma2)
+    plain = ipm.GridProblem(aug, terms, [], fd.responses(aug, np.array([0.0, 1.0])), 1e-6)
+    assert math.isfinite(ipm.solve_grid(plain).gamma2)
 
 
 def test_slow_pole_gain_is_not_inflated_by_the_margin():

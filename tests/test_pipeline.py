@@ -159,3 +159,24 @@ def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path):
     write_report(again, bad, copy)
     report = json.loads((copy / "report.json").read_text())
     assert report["findings"]["iv_gamma_with_error_at_least_without"]["gamma"]["0"]["status_without"] == "failed"
+
+
+def test_infeasible_analysis_without_error_block_implies_infeasible_with_it(quick_run, tmp_path, monkeypatch):
+    config, out, _ = quick_run
+    copy = tmp_path / "implied"
+    shutil.copytree(out, copy)
+    calls = []
+
+    def fake_iqc(self, case, model, beta):
+        calls.append(beta)
+        return {"gamma": None, "verified": False, "status": "infeasible", "message": "", "lmi_dim": 3,
+                "seconds": 0.1, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
+
+    monkeypatch.setattr(Study, "_iqc", fake_iqc)
+    changed = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "grid": 7}})   # new keys
+    again = Study(changed, copy, small=two_masses()).run()
+    assert calls == [None] * len(calls) and len(calls) == len(again["iqc"]) // 2    # only the nominal ones ran
+    for key, entry in again["iqc"].items():
+        assert entry["status"] == "infeasible" and entry["gamma"] is None
+        if key.endswith("-error"):
+            assert "implied" in entry["message"] and entry["beta"] is not None

@@ -469,8 +469,9 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         new = _new_frequencies(fd.worst_frequencies(aug, Q, crossings), omegas)
         t_verify += time.perf_counter() - t1
         if verbose:
-            print(f"frequency route: {len(omegas)} frequencies, normalised gamma {math.sqrt(max(gamma2, 0.0)):.6g}, "
-                  f"inequality fails near {np.round(crossings, 4).tolist()}; adding {np.round(new, 4).tolist()}")
+            print(f"frequency route: {len(omegas)} frequencies, normalised gamma "
+                  f"{math.sqrt(max(gamma2, 0.0)):.6g}, inequality fails near "
+                  f"{np.round(crossings, 4).tolist()}; adding {np.round(new, 4).tolist()}")
         if new.size == 0:
             break
         omegas = np.unique(np.concatenate([omegas, new]))

@@ -76,7 +76,8 @@ def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, n
         return False, crossings, lam0
     # cross-check: Lambda < 0 at a coarse grid and where eigenvalues come close to the circle
     near = np.abs(np.angle(z[dist < 1e-3]))
-    worst = max(_lambda_max(Q, _probe_responses(aug)).max(), _lambda_max(Q, responses(aug, near)).max(initial=-np.inf))
+    worst = max(_lambda_max(Q, _probe_responses(aug)).max(),
+                _lambda_max(Q, responses(aug, near)).max(initial=-np.inf))
     return bool(worst < 0), crossings, lam0
 
 

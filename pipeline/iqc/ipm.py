@@ -172,7 +172,8 @@ class _Block:
         for i, ti in enumerate(self.terms):
             for j in range(i + 1):
                 tj = self.terms[j]
-                Hij = _pair(U[:, self.slices[i], self.slices[j]], V[:, self.slices[i], self.slices[j]], ti, tj)
+                si, sj = self.slices[i], self.slices[j]
+                Hij = _pair(U[:, si, sj], V[:, si, sj], ti, tj)
                 if i == j:
                     H[np.ix_(ti.cols, ti.cols)] += 0.5 * (Hij + Hij.T)
                 else:
@@ -338,7 +339,7 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7,
         mu = (sum(np.einsum("kij,kji->", Si, Zi).real for Si, Zi in zip(S, Z)) + s @ z) / P.nu
         obj = x[-1]
         gap = mu * P.nu / (1.0 + abs(obj))
-        res_p = max(max(np.linalg.norm(r) for r in rp), np.linalg.norm(rp_s, np.inf) if len(s) else 0.0) / norm_b
+        res_p = max([np.linalg.norm(r) for r in rp] + [np.abs(rp_s).max(initial=0.0)]) / norm_b
         res_d = np.linalg.norm(rd) / (1.0 + np.linalg.norm(P.c))
         if verbose:
             print(f"ipm {it:3d} gamma2 {obj:.10g} gap {gap:.2e} res_p {res_p:.2e} res_d {res_d:.2e}")
