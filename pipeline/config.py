@@ -163,7 +163,7 @@ class IQCConfig:
     """Initial frequency grid of the "frequency" method."""
     eps: float = 1e-4
     """Strictness margin of the LMIs (``pipeline.iqc.analyze``'s ``eps``). On the UAS m = 1 loop
-    the frequency route needed two grid rounds with 1e-4 where 1e-6 needed four (twice the time),
+    the frequency route needed two grid refinements with 1e-4 where 1e-6 needed four (twice the time),
     for a verified gamma within 0.1 % (133.76 against 133.68)."""
     max_rounds: int = 8
     """Grid refinements of the "frequency" method before giving up verification."""
