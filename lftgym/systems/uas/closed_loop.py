@@ -33,7 +33,7 @@ filters driven by ``sqrt(pi / dt) n_t``): three driving channels as in the paper
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -108,17 +108,10 @@ class Segment:
 
 
 @dataclass(frozen=True)
-class Flight:
-    """A whole batch of flights: ``time`` (steps,), the :class:`Segment` arrays, the final state."""
+class Flight(Segment):
+    """A whole batch of flights: the :class:`Segment` of all its steps, ``time`` (steps,), the final state."""
 
     time: np.ndarray
-    x_bar: np.ndarray
-    u_bar: np.ndarray
-    tracking_error: np.ndarray
-    d: np.ndarray
-    actuators: np.ndarray
-    reference: ref.ReferenceSegment
-    diverged: np.ndarray
     final: LoopState
 
 
@@ -405,9 +398,7 @@ class ClosedLoop:
         final, seg = self.advance(self.initial_state(batch, x0_bar), steps=steps, fpa=histories[0],
                                   heading=histories[1], steady_wind=wind, turbulence_noise=turb,
                                   sensor_noise=noise)
-        return Flight(time=times, x_bar=seg.x_bar, u_bar=seg.u_bar, tracking_error=seg.tracking_error,
-                      d=seg.d, actuators=seg.actuators, reference=seg.reference, diverged=seg.diverged,
-                      final=final)
+        return Flight(time=times, final=final, **{f.name: getattr(seg, f.name) for f in fields(Segment)})
 
     def linear_interconnection(self) -> StateSpace:
         """Everything but the EOM, linearised at trim with the reference at trim, as one LTI system.
