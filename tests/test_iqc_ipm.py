@@ -70,6 +70,27 @@ def test_structured_schur_complement_equals_the_dense_formula():
     assert np.allclose(adj, [sum(np.trace(A[a][k] @ R[k]).real for k in range(K)) for a in range(P.n_var)])
 
 
+def test_dg_classes_split_the_schur_complement_exactly():
+    # a rate-bounded block of 12 channels: the D-G term is 48 x 48 and splits into a D and a G class
+    lft = random_lft(3, {"a": 12}, 2, 2, seed=1)
+    aug, mults, terms, cons = assemble(lft, {"a": SLTV((-0.2, 0.3), rate=0.1)})
+    P = ipm.GridProblem(aug, terms, cons, fd.responses(aug, np.array([0.0, 0.4, 3.0])), 1e-6)
+    block = P.blocks[0]
+    dg = block.terms[0]
+    assert dg.nz == 48 and [(c.size, len(c.placements), len(c.cols)) for c in dg.classes] == [(24, 2, 300), (24, 2, 276)]
+    rng = np.random.default_rng(2)
+    K, n = block.base.shape[:2]
+    X = rng.standard_normal((2, K, n, n)) + 1j * rng.standard_normal((2, K, n, n))
+    S, Z = (x @ np.conj(np.swapaxes(x, 1, 2)) + np.eye(n) for x in X)
+    H = np.zeros((P.n_var, P.n_var))
+    block.schur(np.linalg.inv(S), Z, H)
+    for t in block.terms:            # one class per term: the formula checked against the dense one above
+        t.classes = ipm._classes(t.J, t.nz, t.cols, max_blocks=1)
+    whole = np.zeros_like(H)
+    block.schur(np.linalg.inv(S), Z, whole)
+    assert np.allclose(H, whole, rtol=1e-10, atol=1e-10 * np.abs(whole).max())
+
+
 def test_ipm_matches_clarabel_on_the_grid_and_is_verified():
     lft, unc, signals = _problem()
     ref = analyze(lft, unc, solver="CLARABEL", signals=signals, method="frequency")

@@ -110,12 +110,29 @@ def _symmetrised(J: sp.csr_matrix, offset: np.ndarray, n: int) -> tuple[sp.csr_m
 
 
 @dataclass
+class _Class:
+    """The sub-blocks ``M[I, J] = s X`` (blocks of ``size`` rows) of a term that share one map ``vec X = J x``.
+
+    ``placements`` lists ``(I, J, s)``; ``J`` is restricted to the columns ``cols`` of x.
+    """
+
+    size: int
+    placements: list[tuple[int, int, float]]
+    J: sp.csr_matrix
+    cols: np.ndarray
+
+
+@dataclass
 class _Term:
-    """``Y^* M Y`` with ``vec M = J x`` (row-major entries); ``J`` restricted to the columns ``cols``."""
+    """``Y^* M Y`` with ``vec M = J x`` (row-major entries); ``J`` restricted to the columns ``cols``.
+
+    ``classes`` split M into sub-blocks with proportional maps (:func:`_classes`).
+    """
 
     Y: np.ndarray         # (K, nz, n)
     J: sp.csr_matrix      # (nz * nz, len(cols))
     cols: np.ndarray
+    classes: list[_Class]
 
     @property
     def nz(self) -> int:
@@ -124,7 +141,61 @@ class _Term:
 
 def _term(Y: np.ndarray, J: sp.csr_matrix) -> _Term:
     cols = np.unique(J.indices)
-    return _Term(Y, J[:, cols].tocsr(), cols)
+    J = J[:, cols].tocsr()
+    return _Term(Y, J, cols, _classes(J, Y.shape[1], cols))
+
+
+def _classes(J: sp.csr_matrix, nz: int, cols: np.ndarray, max_blocks: int = 8,
+             overhead: int = 256) -> list[_Class]:
+    """The split of ``M`` (``nz x nz``, ``vec M = J x``) into equal square blocks with the fewest distinct maps.
+
+    Cost of a split: the area of its distinct maps plus ``overhead`` entries per class (the
+    Python work of a pair of classes). A D-G scaling ``[[h^2 D, G], [G', -D]]`` gives two classes
+    (D and G, two placements each): the Schur complement then forms two ``(nz/2)^2``-row maps
+    instead of one ``nz^2``-row map.
+    """
+    index = np.arange(nz * nz).reshape(nz, nz)
+    best = None
+    for n_blocks in range(1, max_blocks + 1):
+        if nz % n_blocks:
+            continue
+        b = nz // n_blocks
+        found: list[_Class] = []
+        for I in range(n_blocks):
+            for K in range(n_blocks):
+                sub = _canonical(J[index[I * b:(I + 1) * b, K * b:(K + 1) * b].reshape(-1)])
+                if sub.nnz == 0:
+                    continue
+                for c in found:
+                    s = _proportion(sub, c.J)
+                    if s is not None:
+                        c.placements.append((I, K, s))
+                        break
+                else:
+                    found.append(_Class(b, [(I, K, 1.0)], sub, cols))
+        cost = len(found) * (b * b + overhead)
+        if best is None or cost < best[0]:
+            best = (cost, found)
+    out = []
+    for c in best[1]:
+        used = np.unique(c.J.indices)
+        out.append(_Class(c.size, c.placements, c.J[:, used].tocsr(), c.cols[used]))
+    return out
+
+
+def _canonical(A: sp.csr_matrix) -> sp.csr_matrix:
+    A = sp.csr_matrix(A)
+    A.eliminate_zeros()
+    A.sort_indices()
+    return A
+
+
+def _proportion(A: sp.csr_matrix, B: sp.csr_matrix) -> float | None:
+    """``s`` with ``A = s B`` (same sparsity pattern, canonical CSR), else None."""
+    if A.nnz != B.nnz or not (np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)):
+        return None
+    ratio = A.data / B.data
+    return float(ratio[0]) if np.allclose(ratio, ratio[0], rtol=1e-12, atol=0.0) else None
 
 
 def _herm(A: np.ndarray) -> np.ndarray:
@@ -145,43 +216,59 @@ class _Block:
         self.Yall_h = np.conj(np.swapaxes(self.Yall, 1, 2))
         edges = np.cumsum([0] + [t.nz for t in terms])
         self.slices = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+        self._Yh_stacked = [self.Yall_h[:, :, sl].reshape(-1, t.nz) for t, sl in zip(terms, self.slices)]
 
     @property
     def nu(self) -> int:
         return self.base.shape[0] * self.base.shape[1]
 
     def apply(self, x: np.ndarray) -> np.ndarray:
-        """``A(x) = sign sum_i Y^* M_i(x) Y`` (no base)."""
-        out = np.zeros_like(self.base)
-        for t in self.terms:
-            out += _sandwich(t.Y, (t.J @ x[t.cols]).reshape(t.nz, t.nz))
-        return self.sign * out
+        """``A(x) = sign sum_i Y^* M_i(x) Y`` (no base): one product with the stacked ``M_i Y_i``."""
+        MY = np.concatenate([(t.J @ x[t.cols]).reshape(t.nz, t.nz) @ t.Y for t in self.terms], axis=1)
+        return self.sign * (self.Yall_h @ MY)
 
     def adjoint(self, R: np.ndarray, n_var: int) -> np.ndarray:
-        """``A*(R)_a = sum_k Re tr(A_a R_k)``."""
+        """``A*(R)_a = sum_k Re tr(A_a R_k)``; ``sum_k Y_k R_k Y_k^*`` per term as one product over (k, column)."""
         out = np.zeros(n_var)
-        for t in self.terms:
-            Wr = (t.Y @ R @ np.conj(np.swapaxes(t.Y, 1, 2))).real.sum(axis=0)
-            out[t.cols] += self.sign * (t.J.T @ (0.5 * (Wr + Wr.T)).reshape(-1))
+        YR = self.Yall @ R
+        for t, sl, Yh in zip(self.terms, self.slices, self._Yh_stacked):
+            W = (np.swapaxes(YR[:, sl], 0, 1).reshape(t.nz, -1) @ Yh).real
+            out[t.cols] += self.sign * (t.J.T @ (0.5 * (W + W.T)).reshape(-1))
         return out
 
     def schur(self, Sinv: np.ndarray, Z: np.ndarray, H: np.ndarray) -> None:
-        """Add ``sum_k Re tr(A_a S^-1 A_b Z)`` to H (module docstring)."""
+        """Add ``sum_k Re tr(A_a S^-1 A_b Z)`` to H (module docstring), one product per pair of classes."""
         U = self.Yall @ Sinv @ self.Yall_h
         V = self.Yall @ Z @ self.Yall_h
-        for i, ti in enumerate(self.terms):
-            for j in range(i + 1):
-                tj = self.terms[j]
-                si, sj = self.slices[i], self.slices[j]
-                Hij = _pair(U[:, si, sj], V[:, si, sj], ti, tj)
-                if i == j:
-                    H[np.ix_(ti.cols, ti.cols)] += 0.5 * (Hij + Hij.T)
+        parts = [(sl.start, c) for sl, t in zip(self.slices, self.terms) for c in t.classes]
+        for a, (oa, ca) in enumerate(parts):
+            for ob, cb in parts[:a + 1]:
+                Hab = _pair(*_stacked(U, V, oa, ca, ob, cb), ca, cb)
+                if cb is ca:
+                    H[np.ix_(ca.cols, ca.cols)] += 0.5 * (Hab + Hab.T)
                 else:
-                    H[np.ix_(ti.cols, tj.cols)] += Hij
-                    H[np.ix_(tj.cols, ti.cols)] += Hij.T
+                    H[np.ix_(ca.cols, cb.cols)] += Hab
+                    H[np.ix_(cb.cols, ca.cols)] += Hab.T
 
 
-def _pair(Uij: np.ndarray, Vij: np.ndarray, ti: _Term, tj: _Term, chunk_bytes: float = 64e6) -> np.ndarray:
+def _stacked(U: np.ndarray, V: np.ndarray, oa: int, ca: _Class, ob: int, cb: _Class):
+    """``s t U[J, K]`` and ``V[I, L]`` over the placements ``(I, J, s)`` of ca and ``(K, L, t)`` of cb.
+
+    With ``A_a = sum s Y_I^* E_a Y_J``: ``tr(A_a S^-1 A_b Z) = sum s t tr(E_a U_JK E_b V_LI)``,
+    the form :func:`_pair` sums over its first axis.
+    """
+    def rows(o, c, I):
+        return slice(o + I * c.size, o + (I + 1) * c.size)
+
+    Us, Vs = [], []
+    for I, J, s in ca.placements:
+        for K, L, t in cb.placements:
+            Us.append(s * t * U[:, rows(oa, ca, J), rows(ob, cb, K)])
+            Vs.append(V[:, rows(oa, ca, I), rows(ob, cb, L)])
+    return np.concatenate(Us), np.concatenate(Vs)
+
+
+def _pair(Uij: np.ndarray, Vij: np.ndarray, ti: _Class, tj: _Class, chunk_bytes: float = 64e6) -> np.ndarray:
     """``J_i' K_ij J_j`` with ``K[(p,q),(r,s)] = sum_k Re(U[q,r] conj(V[p,s]))``.
 
     ``K`` is formed a few rows p at a time (at most ``chunk_bytes`` each), so that a large block
@@ -312,14 +399,15 @@ def _solve_spd(H: np.ndarray):
     return lambda rhs: (V @ ((V.T @ (rhs / scale)) / lam)) / scale
 
 
-def solve_grid(problem: GridProblem, tol: float = 1e-7,
+def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
                max_iterations: int = 80, stall: int = 10, verbose: bool = False) -> IPMResult:
     """Mehrotra predictor-corrector from an infeasible start; cvxpy variables are assigned.
 
     Stops when the primal residual is below ``tol`` and either the relative duality gap is below
-    ``tol`` with a dual residual below 1e-6, or the gap (below ``1000 tol``) has stopped halving
-    over three iterations; reports "infeasible" when the primal residual has not shrunk by 10 %
-    over ``stall`` iterations.
+    ``gap_tol`` or the gap (below ``100 gap_tol``) has stopped halving over three iterations;
+    reports "infeasible" when the primal residual has not shrunk by 10 % over ``stall``
+    iterations. Only the primal point is used (and verified), so the dual residual, which floors
+    near the optimum of the larger grids, is reported but not required to vanish.
     """
     start = time.perf_counter()
     P, n = problem, problem.n_var
@@ -351,8 +439,8 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7,
         gaps.append(gap)
         # near the optimum the Schur complement is ill-conditioned and the gap and the dual
         # residual floor; the primal point, which is all that is verified, no longer moves then
-        stagnant = len(gaps) > 3 and gap > 0.5 * gaps[-4] and gap < 1e3 * tol
-        if res_p < tol and ((gap < tol and res_d < 1e-6) or stagnant):
+        stagnant = len(gaps) > 3 and gap > 0.5 * gaps[-4] and gap < 1e2 * gap_tol
+        if res_p < tol and (gap < gap_tol or stagnant):
             return _done(P, "optimal", x, it, start, f"relative gap {gap:.1e}, dual residual {res_d:.1e}")
         LiS = [_inverse_factor(Si) for Si in S]
         LiZ = [_inverse_factor(Zi) for Zi in Z]
