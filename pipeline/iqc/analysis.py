@@ -428,7 +428,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
                    base) -> IQCResult:
     omegas = fd.initial_grid(aug, grid)
     t_build, t_solve, t_verify = time.perf_counter() - t0, 0.0, 0.0
-    crossings = np.zeros(0)
+    failing = np.zeros(0)
     for _ in range(max_rounds):
         if solver == IPM:
             t1 = time.perf_counter()
@@ -457,7 +457,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         for t in _BACKOFF if not problems else ():
             g_try = gamma2 * (1 + t) + t
             Q = fd.numeric_Q(aug, num_terms, g_try, 0.0)
-            ok, crossings, lam0 = fd.fdi_holds(aug, Q)
+            ok, failing, lam0 = fd.fdi_holds(aug, Q)
             if ok:
                 verified_g = g_try
                 break
@@ -466,12 +466,12 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
             break
         # refine where the inequality fails even at the largest back-off: where the multipliers
         # themselves, not gamma, are wrong between the grid points
-        new = _new_frequencies(fd.worst_frequencies(aug, Q, crossings), omegas)
+        new = _new_frequencies(fd.worst_frequencies(aug, Q, failing), omegas)
         t_verify += time.perf_counter() - t1
         if verbose:
             print(f"frequency route: {len(omegas)} frequencies, normalised gamma "
                   f"{math.sqrt(max(gamma2, 0.0)):.6g}, inequality fails near "
-                  f"{np.round(crossings, 4).tolist()}; adding {np.round(new, 4).tolist()}")
+                  f"{np.round(failing, 4).tolist()}; adding {np.round(new, 4).tolist()}")
         if new.size == 0:
             break
         omegas = np.unique(np.concatenate([omegas, new]))
@@ -483,5 +483,5 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         res.gamma, res.verified = math.sqrt(verified_g), True
     else:
         res.message = "; ".join(problems) or (f"frequency-domain inequality fails near w = "
-                                              f"{np.round(crossings, 4).tolist()}")
+                                              f"{np.round(failing, 4).tolist()}")
     return res

@@ -60,10 +60,12 @@ def pencil_eigenvalues(aug: Augmented, Q: np.ndarray) -> np.ndarray:
 
 
 def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, np.ndarray, float]:
-    """Whether ``Lambda(w) < 0`` for every w, the unit-circle crossing frequencies, and ``max eig Lambda(0)``.
+    """Whether ``Lambda(w) < 0`` for every w, where it fails, and ``max eig Lambda(0)``.
 
-    Returns ``(holds, crossings, lam0)``: ``crossings`` are the angles in ``[0, pi]`` of pencil
-    eigenvalues within ``tol`` of the unit circle.
+    Returns ``(holds, failing, lam0)``: ``failing`` are the angles in ``[0, pi]`` of pencil
+    eigenvalues within ``tol`` of the unit circle or, when there is none but the cross-check on a
+    coarse grid and at the near-circle eigenvalues finds ``Lambda`` not negative (the pencil's
+    rounding), the angles where it does so.
     """
     Q = 0.5 * (Q + Q.T)
     lam0 = float(_lambda_max(Q, responses(aug, np.array([0.0])))[0])
@@ -74,11 +76,10 @@ def fdi_holds(aug: Augmented, Q: np.ndarray, tol: float = 1e-7) -> tuple[bool, n
     crossings = np.unique(np.round(np.abs(np.angle(z[dist < tol])), 12))
     if lam0 >= 0 or crossings.size:
         return False, crossings, lam0
-    # cross-check: Lambda < 0 at a coarse grid and where eigenvalues come close to the circle
     near = np.abs(np.angle(z[dist < 1e-3]))
-    worst = max(_lambda_max(Q, _probe_responses(aug)).max(),
-                _lambda_max(Q, responses(aug, near)).max(initial=-np.inf))
-    return bool(worst < 0), crossings, lam0
+    checked = np.concatenate([_PROBE, near])
+    lam = np.concatenate([_lambda_max(Q, _probe_responses(aug)), _lambda_max(Q, responses(aug, near))])
+    return bool(lam.max() < 0), np.unique(checked[lam >= 0]), lam0
 
 
 _PROBE = np.linspace(0.0, np.pi, 128)
@@ -92,18 +93,18 @@ def _probe_responses(aug: Augmented) -> np.ndarray:
     return _probe_cache[aug]
 
 
-def worst_frequencies(aug: Augmented, Q: np.ndarray, crossings: np.ndarray, n: int = 16) -> np.ndarray:
+def worst_frequencies(aug: Augmented, Q: np.ndarray, failing: np.ndarray, n: int = 16) -> np.ndarray:
     """Frequencies to add to the grid where the FDI fails: per failing interval, three points.
 
-    The crossings bound the intervals where the FDI fails; each interval is sampled at ``n``
-    points, and where ``max eig Lambda > 0`` its worst point and the midpoints between it and the
-    interval's ends are returned, with the crossings themselves (one round then covers the
-    interval instead of one point of it).
+    The failing angles of :func:`fdi_holds` (crossings) bound the intervals where the FDI fails;
+    each interval is sampled at ``n`` points, and where ``max eig Lambda > 0`` its worst point and
+    the midpoints between it and the interval's ends are returned, with the failing angles
+    themselves (one round then covers the interval instead of one point of it).
     """
-    edges = np.unique(np.concatenate([[0.0, np.pi], crossings]))
+    edges = np.unique(np.concatenate([[0.0, np.pi], failing]))
     ws = np.concatenate([np.linspace(lo, hi, n + 2)[1:-1] for lo, hi in zip(edges[:-1], edges[1:])])
     lam = _lambda_max(Q, responses(aug, ws)).reshape(len(edges) - 1, n)
-    out = [crossings]
+    out = [failing]
     for (lo, hi), row, w in zip(zip(edges[:-1], edges[1:]), lam, ws.reshape(len(edges) - 1, n)):
         if row.max() > 0:
             worst = w[np.argmax(row)]
