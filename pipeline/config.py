@@ -87,9 +87,11 @@ class CoverageConfig:
     L_v: float = 0.0
     """Spread threshold: runs with V_i < L_v are rejected."""
     bins: int = 3
+    """Cells per variable of the grid whose occupied cells are reported."""
     patience: int = 5
+    """Runs added without a lower MD discrepancy before the selection stops (cut back to the best)."""
     selection_variables: list[str] | None = None
-    """Envelope variables the gridding and the MD discrepancy look at; None: the LPV model's
+    """Envelope variables the selection and the MD discrepancy look at; None: the LPV model's
     scheduling parameters rho (what the CFNN reduces), or every variable if none is one."""
     initial_fraction: float = 0.25
     seed: int = 0

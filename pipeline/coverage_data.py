@@ -1,10 +1,17 @@
 """Selection of simulation runs into the CFNN's training set (the paper's Section VI-2).
 
 Falsification with the Coverage environment produces a database of runs, each with its samples
-inside the envelope and its spread V_i. Runs with V_i < L_v are rejected; the rest are taken by a
-uniform gridding of the normalised envelope, greedily: each step adds the run that occupies the
-most grid cells not yet occupied, and runs are added while the modified L2-star discrepancy
-(scipy.stats.qmc.discrepancy, method "MD") of the selected samples keeps improving.
+inside the envelope and its spread V_i. Runs with V_i < L_v are rejected; from the rest, runs are
+added greedily, each step the one that leaves the selected samples most uniform, while the modified
+L2-star discrepancy (MD, as scipy.stats.qmc.discrepancy with method "MD") keeps improving; the
+occupied cells of a uniform grid of the normalised envelope are reported beside it.
+
+The MD of a union of runs is computed exactly from per-run sums: with ``a_ik = |x_ik - 1/2|``,
+``MD^2 = (19/12)^d - (2/n) sum_i f(x_i) + (1/n^2) sum_ij g(x_i, x_j)``,
+``f(x) = prod_k (5/3 - a_k/4 - a_k^2/4)``,
+``g(x, y) = prod_k (15/8 - a_k/4 - b_k/4 - 3|x_k - y_k|/4 + |x_k - y_k|^2/2)``
+(Hickernell 1998), so the sums of f over each run and of g over each pair of runs are formed once and
+every candidate set is scored in O(1); the greedy order needs no subsampling.
 """
 
 from __future__ import annotations
@@ -32,16 +39,37 @@ class RunSelection:
     """Grid cells occupied by the selected samples."""
 
 
-def _discrepancy(unit: np.ndarray, max_points: int, rng: np.random.Generator) -> float:
-    """MD discrepancy, on a fixed-size random subsample when there are many points (O(n^2))."""
-    if unit.shape[0] > max_points:
-        unit = unit[rng.choice(unit.shape[0], max_points, replace=False)]
-    return float(qmc.discrepancy(np.clip(unit, 0.0, 1.0), method="MD"))
+class _RunSums:
+    """Per-run sums of the MD kernel (module docstring): ``f_r`` per run, ``g_rs`` per pair of runs."""
+
+    def __init__(self, runs: Sequence[np.ndarray], chunk: float = 4e6) -> None:
+        """``runs``: non-empty arrays (n_r, d); the pair sums are formed ``chunk`` kernel entries at a time."""
+        runs = [np.clip(np.asarray(r, float), 0.0, 1.0) for r in runs]
+        self.d = runs[0].shape[1]
+        self.n = np.array([len(r) for r in runs])
+        self.f = np.array([np.prod(5 / 3 - np.abs(r - 0.5) / 4 - (r - 0.5) ** 2 / 4, axis=1).sum() for r in runs])
+        every = np.concatenate(runs)
+        a = np.abs(every - 0.5)
+        starts = np.r_[0, np.cumsum(self.n)[:-1]]
+        rows = max(1, int(chunk // len(every)))
+        self.g = np.zeros((len(runs), len(runs)))
+        for i, r0 in enumerate(starts):
+            for c0 in range(r0, r0 + self.n[i], rows):
+                c1 = min(c0 + rows, r0 + self.n[i])
+                kernel = np.ones((c1 - c0, len(every)))
+                for k in range(self.d):
+                    diff = np.abs(every[c0:c1, k, None] - every[None, :, k])
+                    kernel *= 15 / 8 - a[c0:c1, k, None] / 4 - a[None, :, k] / 4 - 3 * diff / 4 + diff ** 2 / 2
+                self.g[i] += np.add.reduceat(kernel.sum(axis=0), starts)
+
+    def discrepancy(self, n: np.ndarray, f: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """The MD discrepancy (in the squared form scipy returns) of sets with ``n`` samples and sums ``f``, ``g``."""
+        return (19 / 12) ** self.d - 2 * f / n + g / n ** 2
 
 
 def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: float, bins: int = 3,
-                patience: int = 2, max_points: int = 2000, seed: int | None = 0) -> RunSelection:
-    """Greedy uniform-gridding selection of runs, stopped when the MD discrepancy stops improving.
+                patience: int = 2) -> RunSelection:
+    """Greedy selection of runs by MD discrepancy, stopped when it stops improving.
 
     Parameters
     ----------
@@ -50,48 +78,43 @@ def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: floa
     spreads : array (n_runs,)
         The spread V_i of each run; runs with ``V_i < min_spread`` (the paper's L_v) are rejected.
     bins : int
-        Grid cells per dimension. Odd by default, so that a run clustered at the centre of the
-        envelope (the operating point, where clustered runs sit) occupies one cell, not the
-        2^d cells that meet at the centre of an even grid.
+        Grid cells per dimension of the reported occupancy.
     patience : int
         Additions without a new best discrepancy after which the selection stops; the selection
         is cut back to the best point.
-    max_points : int
-        Subsample size for the discrepancy (its cost is quadratic in the number of points).
     """
     spreads = np.asarray(spreads, dtype=float)
     if len(unit_samples) != spreads.size:
         raise ConfigError(f"{len(unit_samples)} runs but {spreads.size} spreads")
-    if bins < 1 or patience < 1 or max_points < 2:
-        raise ConfigError("bins and patience must be >= 1 and max_points >= 2")
+    if bins < 1 or patience < 1:
+        raise ConfigError("bins and patience must be >= 1")
     rejected = tuple(int(i) for i in np.flatnonzero(spreads < min_spread))
     candidates = [i for i in range(spreads.size) if spreads[i] >= min_spread and len(unit_samples[i])]
     if not candidates:
         raise ConfigError(f"no run has a spread >= L_v = {min_spread:g} (largest: "
                           f"{spreads.max() if spreads.size else float('nan'):g}); lower L_v or search longer")
-    rng = np.random.default_rng(seed)
-    cells = {}
-    for i in candidates:
-        idx = np.clip((np.asarray(unit_samples[i]) * bins).astype(int), 0, bins - 1)
-        cells[i] = set(map(tuple, idx))
-    occupied: set[tuple[int, ...]] = set()
-    chosen: list[int] = []
+    sums = _RunSums([unit_samples[i] for i in candidates])
+    chosen: list[int] = []                      # positions in candidates
+    n = f = g = 0.0
     history: list[float] = []
     best, since_best = np.inf, 0
-    remaining = list(candidates)
-    while remaining and since_best < patience:
-        # Most new cells first; ties go to the larger spread.
-        gains = [(len(cells[i] - occupied), spreads[i], -i) for i in remaining]
-        pick = remaining[max(range(len(remaining)), key=lambda j: gains[j])]
-        remaining.remove(pick)
+    remaining = np.arange(len(candidates))
+    while remaining.size and since_best < patience:
+        cross = sums.g[np.ix_(remaining, chosen)].sum(axis=1) if chosen else 0.0
+        scores = sums.discrepancy(n + sums.n[remaining], f + sums.f[remaining],
+                                  g + 2 * cross + sums.g[remaining, remaining])
+        k = int(np.argmin(scores))              # ties go to the earlier run (the larger spread)
+        pick = int(remaining[k])
+        n, f, g = n + sums.n[pick], f + sums.f[pick], g + 2 * (cross[k] if chosen else 0.0) + sums.g[pick, pick]
         chosen.append(pick)
-        occupied |= cells[pick]
-        value = _discrepancy(np.concatenate([unit_samples[i] for i in chosen]), max_points, rng)
-        history.append(value)
-        if value < best:
-            best, since_best = value, 0
+        remaining = np.delete(remaining, k)
+        history.append(float(scores[k]))
+        if scores[k] < best:
+            best, since_best = scores[k], 0
         else:
             since_best += 1
     keep = int(np.argmin(history)) + 1
-    final_cells = set().union(*(cells[i] for i in chosen[:keep]))
-    return RunSelection(tuple(chosen[:keep]), tuple(history[:keep]), rejected, len(final_cells))
+    indices = tuple(candidates[i] for i in chosen[:keep])
+    selected = np.clip(np.concatenate([unit_samples[i] for i in indices]), 0.0, 1.0)
+    cells = {tuple(c) for c in np.clip((selected * bins).astype(int), 0, bins - 1)}
+    return RunSelection(indices, tuple(history[:keep]), rejected, len(cells))

@@ -158,7 +158,7 @@ class Study:
             raise ConfigError(f"coverage.selection_variables {unknown} are not envelope variables {list(names)}")
         columns = [names.index(v) for v in variables]
         sel_settings = {"L_v": cfg.coverage.L_v, "bins": cfg.coverage.bins, "patience": cfg.coverage.patience,
-                        "seed": cfg.coverage.seed, "variables": list(variables)}
+                        "variables": list(variables), "order": "discrepancy"}
         sel, k_sel = self._stage("selection", sel_settings, lambda: self._select(cov, columns),
                                  {"coverage": k_cov, "lpv": k_lpv})
         runs = [cov.runs[i] for i in sel.indices]
@@ -259,8 +259,8 @@ class Study:
 
     def _select(self, cov: CoverageData, columns: list[int]):
         c = self.config.coverage
-        return select_runs([u[:, columns] for u in cov.unit], cov.spreads, min_spread=c.L_v, bins=c.bins, patience=c.patience,
-                           seed=c.seed)
+        return select_runs([u[:, columns] for u in cov.unit], cov.spreads, min_spread=c.L_v, bins=c.bins,
+                           patience=c.patience)
 
     @staticmethod
     def _coverage_summary(cov: CoverageData, sel, runs, names) -> dict:
