@@ -160,7 +160,11 @@ class RLAgent(Agent):
         cls = algorithm_class(self.algo)
         policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
         kwargs = self._kwargs(n_train, n_segments)
-        return cls(policy, env, seed=seed, device=self.device, verbose=0, **kwargs)
+        model = cls(policy, env, seed=seed, device=self.device, verbose=0, **kwargs)
+        # a logger without outputs: SB3's default makes a folder under /tmp for every model
+        from stable_baselines3.common.logger import Logger
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        return model
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         from stable_baselines3.common.callbacks import BaseCallback
