@@ -157,6 +157,24 @@ def test_pencil_test_agrees_with_a_dense_sweep():
             assert np.allclose(lam, 0, atol=1e-6)
 
 
+def test_fdi_failure_the_pencil_misses_is_located_by_the_probe(monkeypatch):
+    # when rounding hides the crossings, the cross-check must still fail and say where
+    import pipeline.iqc.frequency as fd_mod
+    lft = random_lft(4, {}, 2, 2, seed=0)
+    g, w_peak = hinf_norm(_nominal(lft))
+    from pipeline.iqc.analysis import PlantSignals, recentre
+    from pipeline.iqc.kyp import Augmented
+    aug = Augmented(PlantSignals(recentre(lft, np.zeros(0)), np.zeros(0, int), 0, [0, 1], [0, 1]))
+    aug.finalize()
+    Fy, Fd = aug.perf()
+    Q = Fy.T @ Fy - (0.9 * g) ** 2 * Fd.T @ Fd
+    monkeypatch.setattr(fd_mod, "pencil_eigenvalues", lambda aug, Q: np.zeros(0, complex))
+    ok, failing, lam0 = fdi_holds(aug, Q)
+    assert not ok and failing.size and lam0 < 0
+    lam = [np.linalg.eigvalsh(p.conj().T @ Q @ p).max() for p in responses(aug, failing)]
+    assert min(lam) >= 0 and failing.min() <= w_peak <= failing.max() + np.pi / 127
+
+
 def test_band_weights_are_the_band_integrals():
     omega = 2 * np.pi / 3
     w = band_weights(omega, (-0.9, 0.0, 0.9))
