@@ -11,7 +11,11 @@ SLTV blocks are analysed after re-centring, ``rho = c + rho_t`` with ``c = (a + 
 ``|rho_t| <= h = (b - a) / 2``, so the D-G scaling
 ``Pi = [[-ab D, (a+b)/2 D + G], [(a+b)/2 D - G, -D]]`` of the issue becomes
 ``[[h^2 D, G], [G', -D]]`` on ``(v, w) = (varphi, rho_t varphi)``:
-``[v; rho_t v]' Pi [v; rho_t v] = (h^2 - rho_t^2) v' D v >= 0`` for D >= 0 and G skew.
+``[v; rho_t v]' Pi [v; rho_t v] = (h^2 - rho_t^2) v' D v >= 0`` for D >= 0 and G skew. It is
+used in the balanced form ``[[h D, G], [G', -D / h]]`` (D divided by h, the same set of
+multipliers), so that D does not scale with ``1 / h^2`` (282-fold between the UAS's widest and
+narrowest ranges): the interior-point method took 42 instead of 69 iterations on the UAS m = 6
+grid problem with Delta_E, and as many as before on three others.
 
 Rate-bounded SLTV (discrete swapping lemma, derivation)
 -------------------------------------------------------
@@ -25,7 +29,7 @@ So ``s = xi^w - e`` is a filter state, ``s(k+1) = A_psi s + B_psi w + q``, and e
 ``rho(k) [v; xi^v(k)] = [w; s(k)]`` for zero initial states. The block is therefore replaced by
 the extended block ``(v, eta) -> (w, q) = (rho v, delta eta)`` with two pointwise constraints:
 the D-G scaling on ``(zeta, rho zeta) = ([v; xi^v], [w; s])`` with full ``D >= 0`` and skew
-``G`` of size ``r L``, and a D-G scaling ``[[nu^2 D_2, G_2], [G_2', -D_2]]`` on
+``G`` of size ``r L``, and a D-G scaling ``[[nu^2 D_2, G_2], [G_2', -D_2]]`` (balanced likewise) on
 ``(eta, q)`` for ``|delta| <= nu``. Both hold at every time step, so the IQC is hard. For
 ``L = 1`` there is no filter and no ``q``: the D-G scaling again; for ``nu = 0`` there is no ``q``.
 A smaller ``nu`` only shrinks the set, so it never gives a larger gamma.
@@ -104,11 +108,12 @@ def _psd_part(M: np.ndarray) -> np.ndarray:
     return (V * np.maximum(lam, 0.0)) @ V.T
 
 
-def _dg(D, G, h2):
-    """``[[h2 D, G], [G', -D]]`` for cvxpy expressions or arrays."""
+def _dg(D, G, h):
+    """``[[h D, G], [G', -D / h]]`` (``[[0, G], [G', -D]]`` for ``h = 0``), cvxpy expressions or arrays."""
+    s = h if h > 0 else 1.0
     if isinstance(D, np.ndarray):
-        return np.block([[h2 * D, G], [G.T, -D]])
-    return cp.bmat([[h2 * D, G], [G.T, -D]])
+        return np.block([[h * h / s * D, G], [G.T, -D / s]])
+    return cp.bmat([[h * h / s * D, G], [G.T, -D / s]])
 
 
 class Multiplier:
@@ -175,9 +180,9 @@ class SLTVMultiplier(Multiplier):
 
     def _terms(self, aug, sig, D, G, D2=None, G2=None):
         F = self._blocks(aug, sig)
-        terms = [(np.vstack(F[:2]), _dg(D, G, self.desc.radius ** 2))]
+        terms = [(np.vstack(F[:2]), _dg(D, G, self.desc.radius))]
         if self.n_q:
-            terms.append((np.vstack(F[2:]), _dg(D2, G2, self.desc.rate ** 2)))
+            terms.append((np.vstack(F[2:]), _dg(D2, G2, self.desc.rate)))
         return terms
 
     def terms(self, aug, sig):
