@@ -15,10 +15,13 @@ low-rank structure ``A_a = Y^* M_a Y``:
 so that for two terms ``i, j`` the block is ``H_ij = J_i' K_ij J_j`` with
 ``K_ij[(p,q),(r,s)] = sum_k Re(U_ij[q,r] conj(V_ij[p,s]))``, one real matrix product of the
 stacked ``[Re U_ij; Im U_ij]`` and ``[Re V_ij; Im V_ij]`` per pair of terms (``J_i`` maps x to
-the entries of ``M_i``). A Newton step costs a few products per pair of terms, linear in the
-number of frequencies and independent of the plant's state dimension. Infeasible start and
-Mehrotra's predictor-corrector (as in SDPT3, Toh, Todd and Tutuncu 1999); a grid problem whose
-primal residual does not vanish is reported as infeasible.
+the entries of ``M_i``). Sub-blocks of a term whose maps are proportional (the D and the G of a
+D-G scaling each appear twice) form one class, and the product is taken per pair of classes
+with their placements stacked along the frequency axis, which shrinks ``K`` fourfold for a D-G
+scaling (:func:`_classes`, :func:`_stacked`). A Newton step costs a few products per pair of
+classes, linear in the number of frequencies and independent of the plant's state dimension.
+Infeasible start and Mehrotra's predictor-corrector (as in SDPT3, Toh, Todd and Tutuncu 1999); a
+grid problem whose primal residual does not vanish is reported as infeasible.
 """
 
 from __future__ import annotations
@@ -111,7 +114,7 @@ def _symmetrised(J: sp.csr_matrix, offset: np.ndarray, n: int) -> tuple[sp.csr_m
 
 @dataclass
 class _Class:
-    """The sub-blocks ``M[I, J] = s X`` (blocks of ``size`` rows) of a term that share one map ``vec X = J x``.
+    """The sub-blocks ``M[I, J] = s X`` (``size`` rows each) of a term that share one map ``vec X = J x``.
 
     ``placements`` lists ``(I, J, s)``; ``J`` is restricted to the columns ``cols`` of x.
     """
@@ -147,10 +150,10 @@ def _term(Y: np.ndarray, J: sp.csr_matrix) -> _Term:
 
 def _classes(J: sp.csr_matrix, nz: int, cols: np.ndarray, max_blocks: int = 8,
              overhead: int = 256) -> list[_Class]:
-    """The split of ``M`` (``nz x nz``, ``vec M = J x``) into equal square blocks with the fewest distinct maps.
+    """The split of ``M`` (``nz x nz``, ``vec M = J x``) into square blocks with the fewest distinct maps.
 
     Cost of a split: the area of its distinct maps plus ``overhead`` entries per class (the
-    Python work of a pair of classes). A D-G scaling ``[[h^2 D, G], [G', -D]]`` gives two classes
+    Python work of a pair of classes). A D-G scaling ``[[h D, G], [G', -D / h]]`` gives two classes
     (D and G, two placements each): the Schur complement then forms two ``(nz/2)^2``-row maps
     instead of one ``nz^2``-row map.
     """
@@ -228,7 +231,7 @@ class _Block:
         return self.sign * (self.Yall_h @ MY)
 
     def adjoint(self, R: np.ndarray, n_var: int) -> np.ndarray:
-        """``A*(R)_a = sum_k Re tr(A_a R_k)``; ``sum_k Y_k R_k Y_k^*`` per term as one product over (k, column)."""
+        """``A*(R)_a = sum_k Re tr(A_a R_k)``; ``sum_k Y_k R_k Y_k^*`` per term as one product."""
         out = np.zeros(n_var)
         YR = self.Yall @ R
         for t, sl, Yh in zip(self.terms, self.slices, self._Yh_stacked):
