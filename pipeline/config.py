@@ -155,6 +155,8 @@ class IQCConfig:
     timeout_s: float | None = 300.0
     """Wall-clock limit of one analysis (s; it runs in a child process): past it the stage records
     status "timeout" and no gamma. None: no limit."""
+    workers: int = 2
+    """Analyses run at once, each in its own single-threaded child process (one per core)."""
     ms: list[int] | None = None
     """Which chosen m to analyse; None: all of them."""
     method: str = "frequency"
@@ -227,5 +229,7 @@ def load_config(path: str | Path | None = None, *, quick: bool = False,
     config = settings.merge(config, overrides or {})
     if config.system.name not in SYSTEMS:
         raise ConfigError(f"system.name must be one of {SYSTEMS}, got {config.system.name!r}")
+    if config.iqc.workers < 1:
+        raise ConfigError(f"iqc.workers must be at least 1, got {config.iqc.workers}")
     return config
 

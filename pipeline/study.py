@@ -28,7 +28,7 @@ import numpy as np
 from lftgym.errors import ConfigError, LftgymError
 from lftgym.linearize import linearize
 from lftgym.systems.small import SmallSystem
-from pipeline.cache import StageCache
+from pipeline.cache import StageCache, stage_key
 from pipeline.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.config import StudyConfig
 from pipeline.coverage_data import select_runs
@@ -200,29 +200,9 @@ class Study:
         sandwich, _ = self._stage("sandwich", sandwich_settings, lambda: self._sandwich(case))
         res["sandwich"] = sandwich
 
-        iqc = {}
-        iqc_settings = {**case_key, **{k: v for k, v in asdict(cfg.iqc).items() if k != "ms"}}
+        iqc_settings = {**case_key, **{k: v for k, v in asdict(cfg.iqc).items() if k not in ("ms", "workers")}}
         analysed = [m for m in chosen if cfg.iqc.ms is None or m in cfg.iqc.ms]
-        for m in analysed:
-            beta = _beta(errors[m])                # the larger of the agent and MC bounds
-            for label, with_error in (("nominal", False), ("error", True)):
-                if with_error and iqc[(m, "nominal")]["status"] == "infeasible":
-                    # on theta_E = 0 the LMI with Delta_E bounds the one without from above, so
-                    # multipliers that worked with Delta_E would work without it
-                    iqc[(m, label)] = {"gamma": None, "verified": False, "status": "infeasible", "lmi_dim": None,
-                                       "seconds": 0.0, "beta": beta, "message": "implied by the analysis "
-                                       "without Delta_E: adding Delta_E only enlarges the uncertainty set"}
-                    log.info("stage iqc-m%s-error: infeasible, implied by iqc-m%s-nominal", m, m)
-                    continue
-                try:
-                    iqc[(m, label)], _ = self._stage(
-                        f"iqc-m{m}-{label}", {**iqc_settings, "beta": beta if with_error else None},
-                        lambda m=m, w=with_error, b=beta: self._iqc(case, models[m], b if w else None),
-                        {"model": models[m]["key"]})
-                except StageError as exc:      # reported, not stored: a rerun tries again
-                    log.error("%s", exc)
-                    iqc[(m, label)] = {"gamma": None, "verified": False, "status": "failed", "lmi_dim": None,
-                                       "seconds": None, "message": str(exc)}
+        iqc = self._iqc_stages(case, models, analysed, errors, iqc_settings)
         res["iqc"] = {f"{m}-{label}": v for (m, label), v in iqc.items()}
         res["models"] = {m: {"delta_size": models[m]["lft"].size, "block_sizes": models[m]["lft"].block_sizes,
                              "bounds": models[m]["bounds"]} for m in chosen}
@@ -346,7 +326,80 @@ class Study:
         return {"gain": res["best"], "curve": res["curve"], "seconds": res["seconds"], "agent": c.agent,
                 "n_simulations": res["n_simulations"]}
 
+    def _iqc_stages(self, case: Case, models: dict, analysed: list[int], errors: dict, settings: dict) -> dict:
+        """The ``iqc-m<m>-<label>`` stages, up to ``iqc.workers`` analyses at once in child processes.
+
+        Cached stages are read; an analysis with Delta_E starts once the one without it has ended,
+        and is recorded as infeasible without running when that one was (on theta_E = 0 the LMI
+        with Delta_E bounds the one without from above). A failed analysis is reported, not stored.
+        """
+        c = self.config.iqc
+        jobs = [(m, label) for m in analysed for label in ("nominal", "error")]
+        done: dict = {}
+        pending, running = list(jobs), {}
+        try:
+            while pending or running:
+                for job in list(pending):
+                    m, label = job
+                    beta = _beta(errors[m])            # the larger of the agent and MC bounds
+                    name = f"iqc-m{m}-{label}"
+                    if label == "error":
+                        if (m, "nominal") not in done:
+                            continue
+                        if done[(m, "nominal")]["status"] == "infeasible":
+                            done[job] = {"gamma": None, "verified": False, "status": "infeasible", "lmi_dim": None,
+                                         "seconds": 0.0, "beta": beta, "message": "implied by the analysis "
+                                         "without Delta_E: adding Delta_E only enlarges the uncertainty set"}
+                            log.info("stage %s: infeasible, implied by iqc-m%s-nominal", name, m)
+                            pending.remove(job)
+                            continue
+                    key = stage_key(name, {**settings, "beta": beta if label == "error" else None},
+                                    {"model": models[m]["key"]})
+                    hit, art = self.cache.load(name, key)
+                    if hit:
+                        log.info("stage %s: loaded from cache (%s)", name, key)
+                        done[job] = art["value"]
+                        self.stages[name] = {"key": key, "from_cache": True, "seconds": art["seconds"]}
+                        pending.remove(job)
+                    elif len(running) < c.workers:
+                        log.info("stage %s: computing (%s)", name, key)
+                        log.info("stage %s: started", name)
+                        b = beta if label == "error" else None
+                        running[job] = (name, key, beta, _Child(lambda m=m, b=b: self._iqc(case, models[m], b)))
+                        pending.remove(job)
+                for job, (name, key, beta, child) in list(running.items()):
+                    out = child.poll()
+                    seconds = time.perf_counter() - child.start
+                    if out is None and (c.timeout_s is None or seconds < c.timeout_s):
+                        continue
+                    child.stop()
+                    del running[job]
+                    if out is not None and out[0] == "error":
+                        message = f"stage {name} failed: the IQC analysis failed: {out[1]}"
+                        log.error("%s", message)
+                        done[job] = {"gamma": None, "verified": False, "status": "failed", "lmi_dim": None,
+                                     "seconds": None, "message": message}
+                        continue
+                    if out is None:
+                        log.warning("IQC analysis stopped after the time limit iqc.timeout_s = %s s", c.timeout_s)
+                        value = {"gamma": None, "verified": False, "status": "timeout", "lmi_dim": None,
+                                 "message": f"no result within iqc.timeout_s = {c.timeout_s} s",
+                                 "seconds": seconds, "beta": beta}
+                    else:
+                        value = out[1]
+                    self.cache.save(name, key, {"value": value, "seconds": seconds})
+                    log.info("stage %s: done in %.1f s", name, seconds)
+                    self.stages[name] = {"key": key, "from_cache": False, "seconds": seconds}
+                    done[job] = value
+                if running:
+                    time.sleep(0.2)
+        finally:
+            for *_, child in running.values():
+                child.stop()
+        return {job: done[job] for job in jobs}
+
     def _iqc(self, case: Case, model: dict, beta: float | None) -> dict:
+        """One analysis (run in a child process by :meth:`_iqc_stages`)."""
         from pipeline.interconnect import add_error_block
         from pipeline.iqc import SLTV, BandedWhite, L2Gain, NormBounded, analyze
         c = self.config.iqc
@@ -362,13 +415,8 @@ class Study:
         signals = [BandedWhite(channels=case.white_channels, omega=c.omega, poles=tuple(c.poles))] \
             if c.banded_white and case.white_channels else []
         start = time.perf_counter()
-        outcome = _call_with_timeout(
-            lambda: _iqc_summary(analyze(lft, unc, L2Gain(), solver=c.solver, signals=signals, method=c.method,
-                                         grid=c.grid, max_rounds=c.max_rounds, eps=c.eps)), c.timeout_s)
-        if outcome is None:
-            log.warning("IQC analysis stopped after the time limit iqc.timeout_s = %s s", c.timeout_s)
-            outcome = {"gamma": None, "verified": False, "status": "timeout", "lmi_dim": None,
-                       "message": f"no result within iqc.timeout_s = {c.timeout_s} s"}
+        outcome = _iqc_summary(analyze(lft, unc, L2Gain(), solver=c.solver, signals=signals, method=c.method,
+                                       grid=c.grid, max_rounds=c.max_rounds, eps=c.eps))
         return {**outcome, "seconds": time.perf_counter() - start, "beta": beta, "delta_size": lft.size,
                 "n_states": lft.nx}
 
@@ -394,28 +442,32 @@ def _child(fn, queue, parent: int) -> None:
         queue.put(("error", f"{type(exc).__name__} in {_origin(exc)}: {exc}"))
 
 
-def _call_with_timeout(fn: Callable[[], dict], timeout: float | None) -> dict | None:
-    """``fn()`` in a forked child process; None when it has not finished within ``timeout`` s."""
-    import multiprocessing as mp
-    import os
-    import queue as queues
-    if timeout is None:
-        return fn()
-    ctx = mp.get_context("fork")
-    q = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(fn, q, os.getpid()), daemon=True)
-    proc.start()
-    try:
-        kind, value = q.get(timeout=timeout)
-    except queues.Empty:
-        return None
-    finally:
-        if proc.is_alive():
-            proc.terminate()
-        proc.join()
-    if kind == "error":
-        raise StageError(f"the IQC analysis failed: {value}")
-    return value
+class _Child:
+    """``fn()`` in a forked child process, polled without blocking."""
+
+    def __init__(self, fn: Callable[[], dict]) -> None:
+        import multiprocessing as mp
+        import os
+        ctx = mp.get_context("fork")
+        self.queue = ctx.Queue()
+        self.proc = ctx.Process(target=_child, args=(fn, self.queue, os.getpid()), daemon=True)
+        self.start = time.perf_counter()
+        self.proc.start()
+
+    def poll(self) -> tuple[str, Any] | None:
+        """``("ok", value)`` or ``("error", message)`` once it has ended, else None."""
+        import queue as queues
+        alive = self.proc.is_alive()
+        try:
+            return self.queue.get(timeout=0.0 if alive else 1.0)
+        except queues.Empty:
+            return None if alive else ("error", f"the child process ended without a result "
+                                                f"(exit code {self.proc.exitcode}; out of memory?)")
+
+    def stop(self) -> None:
+        if self.proc.is_alive():
+            self.proc.terminate()
+        self.proc.join()
 
 
 def _scheduling(of_z: Callable[[np.ndarray], np.ndarray]):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import time
 import tomllib
 
 import numpy as np
@@ -165,18 +166,37 @@ def test_infeasible_analysis_without_error_block_implies_infeasible_with_it(quic
     config, out, _ = quick_run
     copy = tmp_path / "implied"
     shutil.copytree(out, copy)
-    calls = []
 
-    def fake_iqc(self, case, model, beta):
-        calls.append(beta)
+    def fake_iqc(self, case, model, beta):      # runs in the analysis' child process
         return {"gamma": None, "verified": False, "status": "infeasible", "message": "", "lmi_dim": 3,
                 "seconds": 0.1, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
 
     monkeypatch.setattr(Study, "_iqc", fake_iqc)
     changed = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "grid": 7}})   # new keys
     again = Study(changed, copy, small=two_masses()).run()
-    assert calls == [None] * len(calls) and len(calls) == len(again["iqc"]) // 2    # only the nominal ones ran
     for key, entry in again["iqc"].items():
         assert entry["status"] == "infeasible" and entry["gamma"] is None
-        if key.endswith("-error"):
+        ran = f"iqc-m{key}" in again["stages"]
+        if key.endswith("-nominal"):       # the fake ran, with beta None
+            assert ran and entry["lmi_dim"] == 3 and entry["beta"] is None
+        else:                              # not run: implied
+            assert not ran and entry["lmi_dim"] is None
             assert "implied" in entry["message"] and entry["beta"] is not None
+
+
+def test_analysis_past_its_time_limit_is_stopped_and_recorded(quick_run, tmp_path, monkeypatch):
+    config, out, _ = quick_run
+    copy = tmp_path / "slow"
+    shutil.copytree(out, copy)
+
+    def stuck_iqc(self, case, model, beta):      # never returns within the limit
+        time.sleep(600)
+
+    monkeypatch.setattr(Study, "_iqc", stuck_iqc)
+    slow = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "timeout_s": 0.5, "grid": 9}})
+    start = time.perf_counter()
+    again = Study(slow, copy, small=two_masses()).run()
+    assert time.perf_counter() - start < 120       # the children were stopped, not waited for
+    for key, entry in again["iqc"].items():
+        assert entry["status"] == "timeout" and entry["gamma"] is None
+        assert not again["stages"][f"iqc-m{key}"]["from_cache"]   # stored: a rerun reads it
