@@ -329,14 +329,15 @@ class Study:
     def _iqc_stages(self, case: Case, models: dict, analysed: list[int], errors: dict, settings: dict) -> dict:
         """The ``iqc-m<m>-<label>`` stages, up to ``iqc.workers`` analyses at once in child processes.
 
-        Cached stages are read; an analysis with Delta_E starts once the one without it has ended,
-        and is recorded as infeasible without running when that one was (on theta_E = 0 the LMI
-        with Delta_E bounds the one without from above). A failed analysis is reported, not stored.
+        The largest Delta starts first (the longest analyses). Cached stages are read; an analysis
+        with Delta_E starts once the one without it has ended, and is recorded as infeasible without
+        running when that one was (on theta_E = 0 the LMI with Delta_E bounds the one without from
+        above). A failed analysis is reported, not stored.
         """
         c = self.config.iqc
         jobs = [(m, label) for m in analysed for label in ("nominal", "error")]
         done: dict = {}
-        pending, running = list(jobs), {}
+        pending, running = sorted(jobs, key=lambda job: -models[job[0]]["lft"].size), {}
         try:
             while pending or running:
                 for job in list(pending):
