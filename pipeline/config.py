@@ -152,9 +152,10 @@ class IQCConfig:
     """"IPM" (pipeline.iqc.ipm: the frequency route's grid SDP solved with its structure) or any
     installed cvxpy SDP solver ("SCS", "CLARABEL"; these did not finish the m >= 1 analyses of the
     UAS within 150 s)."""
-    timeout_s: float | None = 300.0
+    timeout_s: float | None = 600.0
     """Wall-clock limit of one analysis (s; it runs in a child process): past it the stage records
-    status "timeout" and no gamma. None: no limit."""
+    status "timeout" and no gamma. None: no limit. The longest UAS analysis (m = 6 with Delta_E)
+    took 328 s on the shared 2-core machine."""
     workers: int = 2
     """Analyses run at once, each in its own single-threaded child process (one per core)."""
     ms: list[int] | None = None
