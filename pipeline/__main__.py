@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     """Command line entry point; returns the exit status."""
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, help="TOML file of settings (see pipeline.config)")
-    parser.add_argument("--quick", action="store_true", help="the reduced configuration (about 2 min on the UAS)")
+    parser.add_argument("--quick", action="store_true", help="the reduced configuration (under a minute on the UAS)")
     parser.add_argument("--out", type=Path, default=Path("runs/study"), help="output folder (default runs/study)")
     parser.add_argument("--system", choices=SYSTEMS, help="override system.name")
     parser.add_argument("--print-config", action="store_true", help="print the effective settings and exit")

@@ -1,7 +1,7 @@
 """The settings of ``python -m pipeline``: one typed section per stage, defaults written down here.
 
 The defaults are the full study on the fixed-wing UAS (target: under 20 minutes on 2 cores);
-:data:`QUICK` holds the overrides of ``--quick`` (about 2 minutes on the UAS). A TOML file sets
+:data:`QUICK` holds the overrides of ``--quick`` (under a minute on the UAS). A TOML file sets
 any subset, with one table per section, e.g.::
 
     [system]
