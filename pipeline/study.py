@@ -375,29 +375,33 @@ class Study:
                         continue
                     child.stop()
                     del running[job]
-                    if out is not None and out[0] == "error":
-                        message = f"stage {name} failed: the IQC analysis failed: {out[1]}"
-                        log.error("%s", message)
-                        done[job] = {"gamma": None, "verified": False, "status": "failed", "lmi_dim": None,
-                                     "seconds": None, "message": message}
-                        continue
-                    if out is None:
-                        log.warning("IQC analysis stopped after the time limit iqc.timeout_s = %s s", c.timeout_s)
-                        value = {"gamma": None, "verified": False, "status": "timeout", "lmi_dim": None,
-                                 "message": f"no result within iqc.timeout_s = {c.timeout_s} s",
-                                 "seconds": seconds, "beta": beta}
-                    else:
-                        value = out[1]
-                    self.cache.save(name, key, {"value": value, "seconds": seconds})
-                    log.info("stage %s: done in %.1f s", name, seconds)
-                    self.stages[name] = {"key": key, "from_cache": False, "seconds": seconds}
-                    done[job] = value
+                    done[job] = self._iqc_outcome(name, key, beta, out, seconds)
                 if running:
                     time.sleep(0.2)
         finally:
             for *_, child in running.values():
                 child.stop()
         return {job: done[job] for job in jobs}
+
+    def _iqc_outcome(self, name: str, key: str, beta: float | None, out, seconds: float) -> dict:
+        """The entry of an analysis that ended (``out`` from :meth:`_Child.poll`) or ran out of time
+        (``out`` None); stored unless it failed."""
+        c = self.config.iqc
+        if out is not None and out[0] == "error":
+            message = f"stage {name} failed: the IQC analysis failed: {out[1]}"
+            log.error("%s", message)
+            return {"gamma": None, "verified": False, "status": "failed", "lmi_dim": None, "seconds": None,
+                    "message": message}
+        if out is None:
+            log.warning("IQC analysis stopped after the time limit iqc.timeout_s = %s s", c.timeout_s)
+            value = {"gamma": None, "verified": False, "status": "timeout", "lmi_dim": None,
+                     "message": f"no result within iqc.timeout_s = {c.timeout_s} s", "seconds": seconds, "beta": beta}
+        else:
+            value = out[1]
+        self.cache.save(name, key, {"value": value, "seconds": seconds})
+        log.info("stage %s: done in %.1f s", name, seconds)
+        self.stages[name] = {"key": key, "from_cache": False, "seconds": seconds}
+        return value
 
     def _iqc(self, case: Case, model: dict, beta: float | None) -> dict:
         """One analysis (run in a child process by :meth:`_iqc_stages`)."""
