@@ -20,7 +20,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 
 from lftgym.errors import ConfigError
 
@@ -43,11 +42,12 @@ class _RunSums:
     """Per-run sums of the MD kernel (module docstring): ``f_r`` per run, ``g_rs`` per pair of runs."""
 
     def __init__(self, runs: Sequence[np.ndarray], chunk: float = 4e6) -> None:
-        """``runs``: non-empty arrays (n_r, d); the pair sums are formed ``chunk`` kernel entries at a time."""
+        """``runs``: non-empty arrays (n_r, d); the pair sums take ``chunk`` kernel entries at a time."""
         runs = [np.clip(np.asarray(r, float), 0.0, 1.0) for r in runs]
         self.d = runs[0].shape[1]
         self.n = np.array([len(r) for r in runs])
-        self.f = np.array([np.prod(5 / 3 - np.abs(r - 0.5) / 4 - (r - 0.5) ** 2 / 4, axis=1).sum() for r in runs])
+        self.f = np.array([np.prod(5 / 3 - np.abs(r - 0.5) / 4 - (r - 0.5) ** 2 / 4, axis=1).sum()
+                           for r in runs])
         every = np.concatenate(runs)
         a = np.abs(every - 0.5)
         starts = np.r_[0, np.cumsum(self.n)[:-1]]
@@ -59,11 +59,12 @@ class _RunSums:
                 kernel = np.ones((c1 - c0, len(every)))
                 for k in range(self.d):
                     diff = np.abs(every[c0:c1, k, None] - every[None, :, k])
-                    kernel *= 15 / 8 - a[c0:c1, k, None] / 4 - a[None, :, k] / 4 - 3 * diff / 4 + diff ** 2 / 2
+                    kernel *= (15 / 8 - a[c0:c1, k, None] / 4 - a[None, :, k] / 4
+                               - 3 * diff / 4 + diff ** 2 / 2)
                 self.g[i] += np.add.reduceat(kernel.sum(axis=0), starts)
 
     def discrepancy(self, n: np.ndarray, f: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """The MD discrepancy (in the squared form scipy returns) of sets with ``n`` samples and sums ``f``, ``g``."""
+        """The MD discrepancy (squared, as scipy returns it) of sets of ``n`` samples with sums f, g."""
         return (19 / 12) ** self.d - 2 * f / n + g / n ** 2
 
 
@@ -103,9 +104,10 @@ def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: floa
         cross = sums.g[np.ix_(remaining, chosen)].sum(axis=1) if chosen else 0.0
         scores = sums.discrepancy(n + sums.n[remaining], f + sums.f[remaining],
                                   g + 2 * cross + sums.g[remaining, remaining])
-        k = int(np.argmin(scores))              # ties go to the earlier run (the larger spread)
+        k = int(np.argmin(scores))              # ties go to the earlier run
         pick = int(remaining[k])
-        n, f, g = n + sums.n[pick], f + sums.f[pick], g + 2 * (cross[k] if chosen else 0.0) + sums.g[pick, pick]
+        g += 2 * (cross[k] if chosen else 0.0) + sums.g[pick, pick]
+        n, f = n + sums.n[pick], f + sums.f[pick]
         chosen.append(pick)
         remaining = np.delete(remaining, k)
         history.append(float(scores[k]))
