@@ -177,9 +177,10 @@ class IQCConfig:
     basis_length: int = 2
     pole: float = -0.5
     banded_white: bool = False
-    """Banded white noise IQC on the sensor-noise channels (UAS), as the paper. Off by default:
-    on the 12 noise channels it made even the linear loop's analysis (m = 0) run past 12 minutes
-    on the shared 2-core machine (SCS, frequency route), against under a minute without it."""
+    """Banded white noise IQC on the sensor-noise channels (UAS), as the paper. Off by default for
+    time: with the IPM it lowered gamma from 89.41 to 36.91 for m = 0 (17.9 s against 0.8 s), to
+    37.05 with Delta_E (156 s against 1.4 s) and from 128.8 to 68.73 for m = 1 (438 s against
+    90 s), so the m = 6 analyses would take the full study far past its 20-minute target."""
     omega: float = 2.0 * math.pi / 3.0
     poles: list[float] = field(default_factory=lambda: [-0.9, 0.9])
     nonlinear_error: bool = True
