@@ -180,7 +180,8 @@ class IQCConfig:
     """Banded white noise IQC on the sensor-noise channels (UAS), as the paper. Off by default for
     time: with the IPM it lowered gamma from 89.41 to 36.91 for m = 0 (17.9 s against 0.8 s), to
     37.05 with Delta_E (156 s against 1.4 s) and from 128.8 to 68.73 for m = 1 (438 s against
-    90 s), so the m = 6 analyses would take the full study far past its 20-minute target."""
+    90 s). m = 6 was not run with it; at m = 1's ratio (about 5x) the full study would pass its
+    20-minute target."""
     omega: float = 2.0 * math.pi / 3.0
     poles: list[float] = field(default_factory=lambda: [-0.9, 0.9])
     nonlinear_error: bool = True
