@@ -5,10 +5,11 @@ setting reruns exactly what depends on it; an interrupted run resumes from the l
 
 ``linearize`` (trim, linearisation, ZOH, eq. (4)) -> ``pnlss`` (eqs. (5)-(6)) -> ``lpv`` (eq. (7))
 -> ``lft`` (eq. (2)) -> ``coverage`` (falsification for uniform data, Section VI-2) ->
-``selection`` (spread threshold L_v, uniform gridding, MD discrepancy) -> ``cfnn-m<m>`` for each
+``selection`` (spread threshold L_v, greedy by MD discrepancy) -> ``cfnn-m<m>`` for each
 reduced size (eqs. (10)-(13), PCA beside) -> choice of m by Delta size -> ``error-m<m>`` (the
 Delta_E bound, eq. (14), agent and Monte Carlo at equal budget) and ``sandwich`` (the nonlinear
-system's own gain) -> ``iqc-m<m>-nominal`` / ``iqc-m<m>-error`` (gamma without / with Delta_E).
+system's own gain) -> ``iqc-m<m>-nominal`` / ``iqc-m<m>-error`` (gamma without / with Delta_E;
+``iqc.workers`` analyses at a time).
 
 Every artefact records the seconds it took to compute, so a run served from the cache still
 reports the original times. A log of what ran is written to ``<out>/study.log``.
