@@ -111,18 +111,26 @@ class StageCache:
             raise
         return path
 
+    def lookup(self, stage: str, settings: Any,
+               inputs: Mapping[str, str] | None = None) -> tuple[str, bool, Any]:
+        """``(key, from_cache, artefact)``: the stage's key and its stored artefact (None if absent)."""
+        key = stage_key(stage, settings, inputs)
+        hit, artefact = self.load(stage, key)
+        if hit:
+            log.info("stage %s: loaded from cache (%s)", stage, key)
+        else:
+            log.info("stage %s: computing (%s)", stage, key)
+        return key, hit, artefact
+
     def run(self, stage: str, settings: Any, compute: Callable[[], Any],
             inputs: Mapping[str, str] | None = None) -> tuple[Any, str, bool]:
         """Load a stage's artefact or compute and store it.
 
         Returns ``(artefact, key, from_cache)``.
         """
-        key = stage_key(stage, settings, inputs)
-        hit, artefact = self.load(stage, key)
+        key, hit, artefact = self.lookup(stage, settings, inputs)
         if hit:
-            log.info("stage %s: loaded from cache (%s)", stage, key)
             return artefact, key, True
-        log.info("stage %s: computing (%s)", stage, key)
         artefact = compute()
         self.save(stage, key, artefact)
         return artefact, key, False

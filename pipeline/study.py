@@ -29,7 +29,7 @@ import numpy as np
 from lftgym.errors import ConfigError, LftgymError
 from lftgym.linearize import linearize
 from lftgym.systems.small import SmallSystem
-from pipeline.cache import StageCache, stage_key
+from pipeline.cache import StageCache
 from pipeline.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.config import StudyConfig
 from pipeline.coverage_data import select_runs
@@ -338,6 +338,7 @@ class Study:
         c = self.config.iqc
         jobs = [(m, label) for m in analysed for label in ("nominal", "error")]
         done: dict = {}
+        looked_up: dict = {}                           # job -> (key, from_cache, artefact), once each
         pending, running = sorted(jobs, key=lambda job: -models[job[0]]["lft"].size), {}
         try:
             while pending or running:
@@ -355,16 +356,16 @@ class Study:
                             log.info("stage %s: infeasible, implied by iqc-m%s-nominal", name, m)
                             pending.remove(job)
                             continue
-                    key = stage_key(name, {**settings, "beta": beta if label == "error" else None},
-                                    {"model": models[m]["key"]})
-                    hit, art = self.cache.load(name, key)
+                    if job not in looked_up:
+                        looked_up[job] = self.cache.lookup(
+                            name, {**settings, "beta": beta if label == "error" else None},
+                            {"model": models[m]["key"]})
+                    key, hit, art = looked_up[job]
                     if hit:
-                        log.info("stage %s: loaded from cache (%s)", name, key)
                         done[job] = art["value"]
                         self.stages[name] = {"key": key, "from_cache": True, "seconds": art["seconds"]}
                         pending.remove(job)
                     elif len(running) < c.workers:
-                        log.info("stage %s: computing (%s)", name, key)
                         log.info("stage %s: started", name)
                         b = beta if label == "error" else None
                         running[job] = (name, key, beta, _Child(lambda m=m, b=b: self._iqc(case, models[m], b)))
