@@ -174,7 +174,7 @@ class UASCase(Case):
         """Falsification with the Coverage env and ``cfg.agent``; the best runs replayed for samples."""
         import agents
         from lftgym.envs import Coverage
-        from lftgym.envs.pairs import uas_absolute, uas_envelope_columns
+        from lftgym.envs.uas_pair import uas_absolute, uas_envelope_columns
         env = Coverage(n_segments=cfg.n_segments, segment_steps=cfg.segment_steps, airspeed=self.airspeed,
                        dt=self.dt, turbulence=self.turbulence, envelope=self.envelope,
                        initial_fraction=cfg.initial_fraction, noise_seed=cfg.seed)
@@ -194,7 +194,7 @@ class UASCase(Case):
                             {"best_spread": result.best_objective})
 
     def _signals(self, cfg: ErrorGainConfig) -> dict[str, tuple[float, float]]:
-        from lftgym.envs.pairs import UAS_BOUNDS
+        from lftgym.envs.uas_pair import UAS_BOUNDS
         names = ["wind_n", "wind_e", "wind_d"] if cfg.signals is None else list(cfg.signals)
         unknown = [n for n in names if n not in UAS_BOUNDS]
         if unknown:

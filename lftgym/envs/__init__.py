@@ -13,7 +13,8 @@ from lftgym.envs.base import FalsificationEnv
 from lftgym.envs.coverage import Coverage
 from lftgym.envs.error_gain import ErrorGain, lti_error_gain
 from lftgym.envs.exact import exact_gain
-from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair, UASPair
+from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair
+from lftgym.envs.uas_pair import UASPair
 from lftgym.envs.signals import Signal, SignalSet
 from lftgym.envs.vector import FalsificationVectorEnv
 

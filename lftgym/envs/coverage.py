@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from lftgym.envs.base import FalsificationEnv, SegmentResult
-from lftgym.envs.pairs import (UAS_BOUNDS, UAS_SIGNALS, uas_absolute, uas_advance, uas_default_envelope,
+from lftgym.envs.uas_pair import (UAS_BOUNDS, UAS_SIGNALS, uas_absolute, uas_advance, uas_default_envelope,
                                uas_draw_noise, uas_envelope_columns)
 from lftgym.envs.signals import SignalSet
 from lftgym.errors import ConfigError

@@ -7,7 +7,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from lftgym.envs.base import FalsificationEnv, SegmentResult
-from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair, UASPair
+from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair
+from lftgym.envs.uas_pair import UASPair
 from lftgym.envs.signals import SignalSet
 from lftgym.errors import ConfigError
 from lftgym.systems import small
