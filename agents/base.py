@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from lftgym.errors import ConfigError, LftgymError, ShapeError
+from lftgym.envs.base import check_batch
+from lftgym.errors import ConfigError, LftgymError
 
 PHASES = ("search", "training")
 
@@ -194,8 +195,9 @@ def env_dims(env) -> tuple[int, int, int]:
     except AttributeError as exc:
         raise ConfigError(f"{type(base).__name__} is not a falsification env: it lacks {exc.name!r}; "
                           "agents need param_dim, n_segments, action_dim and evaluate()") from exc
-    if dims[0] != dims[1] * dims[2]:
-        raise ConfigError(f"param_dim {dims[0]} != n_segments {dims[1]} x action_dim {dims[2]}")
+    if not 1 <= dims[0] <= dims[1] * dims[2]:
+        raise ConfigError(f"param_dim {dims[0]} must lie in [1, n_segments {dims[1]} x action_dim {dims[2]}] "
+                          "(run constants appear once in the parameter vector)")
     return dims
 
 
@@ -258,10 +260,7 @@ class CountingEvaluator:
 
         With ``with_info=True`` return ``(objectives, infos)``. Parameters are clipped to [-1, 1].
         """
-        params = np.atleast_2d(np.asarray(params, dtype=float))
-        if params.ndim != 2 or params.shape[1] != self.param_dim:
-            raise ShapeError(f"params must have shape (n, {self.param_dim}), got {params.shape}")
-        params = np.clip(params, -1.0, 1.0)
+        params = np.clip(check_batch(params, "params", self.param_dim), -1.0, 1.0)
         n = params.shape[0]
         self.reserve(n)
         start = time.perf_counter()

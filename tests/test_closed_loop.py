@@ -117,7 +117,7 @@ def test_disturbance_channels_and_segments(loop):
     assert loop.n_disturbance == len(loop.disturbance_names) == 18 == whole.d.shape[2]
     assert np.array_equal(whole.d[..., :3], np.repeat(wind[:, None], steps, 1))
     assert np.array_equal(whole.d[..., 3:6], nz["turbulence_noise"])
-    assert np.allclose(whole.d[..., 6:], nz["sensor_noise"] * loop.measurement_sigmas)
+    assert np.array_equal(whole.d[..., 6:], nz["sensor_noise"])           # per unit sigma
     assert loop.measurement_sigmas[0] == pytest.approx(np.radians(0.13))
     # Two segments give the same flight as one.
     mid, first = loop.advance(start, steps=25, fpa=0.05, heading=heading[:, :25], steady_wind=wind,
@@ -130,9 +130,10 @@ def test_disturbance_channels_and_segments(loop):
 
 
 def test_dryden_zoh_variance():
-    """The held-noise discretisation gives gust sigmas within 1 % of the Dryden sigmas."""
+    """The held-noise discretisation gives gust sigmas within 1 % of the Dryden sigmas when driven
+    by the physical turbulence in d's units: white samples of variance pi / dt."""
     loop = ClosedLoop(turbulence="moderate", controller=default_controller())
-    P = solve_discrete_lyapunov(loop._Aw, loop._Bw @ loop._Bw.T)
+    P = solve_discrete_lyapunov(loop._Aw, loop._Bw @ loop._Bw.T * np.pi / loop.dt)
     sigma = np.sqrt(np.diag(loop._Cw @ P @ loop._Cw.T))
     assert np.allclose(sigma, DRYDEN_INTENSITIES["moderate"].sigmas, rtol=1e-2)
 

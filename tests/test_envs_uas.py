@@ -48,9 +48,11 @@ def test_uas_rewards_telescope_and_agree_with_evaluate(env_id):
     for row, objective in zip(params, objectives):
         env.reset(seed=4)
         total = 0.0
-        for a in row.reshape(base.n_segments, base.action_dim):
+        for a in base.actions(row)[0]:
             _, reward, terminated, _, info = env.step(a)
             total += reward
+            if terminated:          # at the end, or where the run left the envelope
+                break
         assert terminated
         assert info["objective"] == pytest.approx(objective, rel=1e-9)
         assert total == pytest.approx(objective, rel=1e-9, abs=1e-12)
@@ -58,25 +60,69 @@ def test_uas_rewards_telescope_and_agree_with_evaluate(env_id):
 
 
 def test_uas_error_gain_equals_an_independent_closed_loop_simulation(loops):
-    # constant wind, no maneuver: the env's objective from ClosedLoop.simulate of both loops
+    # the searched d (wind and turbulence channels, piecewise linear from 0) fed to both loops by hand
     reference, model = loops
-    env = ErrorGain(signals={"wind_n": (-3.0, 3.0), "wind_e": (-3.0, 3.0)}, **SHORT)
-    params = np.array([[0.5, -1.0] * 3, [-0.2, 0.3] * 3])
-    expected = []
-    for wind in ([1.5, -3.0, 0.0], [-0.6, 0.9, 0.0]):   # batch 1: the same noise draws as the env
-        ref, mod = (loop.simulate(steady_wind=np.array([wind]), fpa_points=np.zeros((1, 1)),
-                                  heading_points=np.zeros((1, 1)), duration=30 * loop.dt, seed=9)
-                    for loop in loops)
-        expected.append(np.linalg.norm(ref.x_bar - mod.x_bar) / np.linalg.norm(ref.d))
-    np.testing.assert_allclose(env.evaluate(params, seed=9), expected, rtol=1e-10)
+    env = ErrorGain(signals={"wind_n": (-3.0, 3.0), "turb_w": (-2.0, 2.0)}, **SHORT)
+    params = np.array([[0.5, -1.0, 0.2, 0.3, -0.4, 0.1], [-0.2, 0.3, 0.0, 0.6, 1.0, -1.0]])
+    d = np.zeros((2, 30, 18))
+    knots = np.concatenate([np.zeros((2, 1, 2)), params.reshape(2, 3, 2) * [3.0, 2.0]], axis=1)
+    t = np.arange(30) / 10.0                                   # in segments: knot k at t = k
+    for c, channel in enumerate((0, 5)):
+        d[:, :, channel] = [np.interp(t, np.arange(4), knots[i, :, c]) for i in range(2)]
+    runs = []
+    for loop in loops:
+        _, seg = loop.advance(loop.initial_state(2), steps=30, fpa=loop.trim.flight_path_angle, heading=0.0,
+                              steady_wind=d[..., :3], turbulence_noise=d[..., 3:6], sensor_noise=d[..., 6:])
+        runs.append(seg.x_bar)
+    expected = np.linalg.norm(runs[0] - runs[1], axis=(1, 2)) / np.linalg.norm(d, axis=(1, 2))
+    np.testing.assert_allclose(env.evaluate(params), expected, rtol=1e-10)
 
 
-def test_uas_error_gain_input_norm_is_bounded_below_by_the_turbulence():
-    # well-posedness: d contains the fixed-intensity turbulence noise whatever is searched
-    env = ErrorGain(**SHORT)
-    _, infos = env.evaluate(np.zeros((1, env.param_dim)), seed=3, return_info=True)
-    turbulence = np.random.default_rng(3).standard_normal((30, 3))
-    assert infos[0]["input_norm"] >= np.linalg.norm(turbulence)
+@pytest.mark.parametrize("kind", ["iqc", "eom", "gain"])
+def test_uas_every_parameter_has_an_effect(kind):
+    # the default UAS envs search every channel of d; no coordinate is dead
+    env = ErrorGain(kind=kind, n_segments=2, segment_steps=10)
+    assert env.param_dim == 2 * 18 and env.signals.names == env.pair.signal_names
+    base = np.full(env.param_dim, 0.01)
+    perturbed = np.tile(base, (env.param_dim, 1)) + 0.01 * np.eye(env.param_dim)
+    values = env.evaluate(np.vstack([base, perturbed]))
+    assert np.all(np.abs(values[1:] - values[0]) > 1e-12 * values[0])
+
+
+def test_uas_run_counts_up_to_where_it_leaves_the_envelope(loops):
+    # a large pitch-attitude sensor error drives the reference out of H: the ratio is that of the
+    # samples before
+    reference = loops[0]
+    env = ErrorGain(kind="gain", signals={"noise_theta": (-200.0, 200.0)}, n_segments=4, segment_steps=25)
+    values, infos = env.evaluate(np.array([[1.0, 1.0, 1.0, 1.0], [0.01, 0.01, 0.01, 0.01]]), return_info=True)
+    assert infos[0]["invalid"] == "left_envelope" and infos[0]["segment"] < 4
+    assert infos[1]["invalid"] is None and infos[1]["segment"] == 4
+    d = np.zeros((1, 100, 18))
+    d[0, :, 13] = np.interp(np.arange(100) / 25.0, np.arange(5), [0.0, 200.0, 200.0, 200.0, 200.0])
+    _, seg = reference.advance(reference.initial_state(1), steps=100, fpa=reference.trim.flight_path_angle,
+                               heading=0.0, steady_wind=d[..., :3], turbulence_noise=d[..., 3:6],
+                               sensor_noise=d[..., 6:])
+    H = default_envelope()
+    inside = H.contains(flight_variables(reference, seg.x_bar, seg.u_bar))[0]
+    first_out = int(np.argmin(inside))
+    assert 0 < first_out < 100 and inside[:first_out].all()
+    expected = np.linalg.norm(seg.x_bar[0, :first_out]) / np.linalg.norm(d[0, :first_out])
+    assert values[0] == pytest.approx(expected, rel=1e-10)
+
+
+def test_uas_scheduling_bounds_end_a_run():
+    # an LPV model whose scheduling (q) must stay in a tight box: the run ends when it leaves
+    loop = ClosedLoop()
+    lin = linearize(eom(), loop.trim.x, loop.trim.u)
+    Ad, Bd = zoh(lin.A, lin.B, loop.dt)
+    M = np.hstack([Ad, Bd])
+    lpv = PolyLPV(["q"], {(0,): M, (1,): np.zeros_like(M)}, nx=12, nu=6)
+    kwargs = dict(signals={"turb_w": (-5.0, 5.0)}, n_segments=4, segment_steps=25, model=lpv)
+    p = np.full((1, 4), 0.5)
+    free, infos = ErrorGain(**kwargs).evaluate(p, return_info=True)
+    assert infos[0]["invalid"] is None
+    bounded, infos = ErrorGain(scheduling_bounds=([-1e-3], [1e-3]), **kwargs).evaluate(p, return_info=True)
+    assert infos[0]["invalid"] == "scheduling" and bounded[0] < free[0]
 
 
 def test_uas_polylpv_nominal_model_equals_linear_model():
@@ -85,7 +131,7 @@ def test_uas_polylpv_nominal_model_equals_linear_model():
     Ad, Bd = zoh(lin.A, lin.B, loop.dt)
     M = np.hstack([Ad, Bd])
     lpv = PolyLPV(["q", "phi"], {(0, 0): M, (1, 0): np.zeros_like(M), (0, 1): np.zeros_like(M)}, nx=12, nu=6)
-    params = np.random.default_rng(1).uniform(-1, 1, (2, 15))
+    params = np.random.default_rng(1).uniform(-0.1, 0.1, (2, 3 * 18))
     linear = ErrorGain(**SHORT).evaluate(params)
     poly = ErrorGain(model=lpv, **SHORT).evaluate(params)
     np.testing.assert_allclose(poly, linear, rtol=1e-10)
@@ -96,7 +142,8 @@ def test_coverage_objective_and_samples_from_an_independent_simulation(loops):
     loop = loops[0]
     env = Coverage(signals={"x0_q": (-0.2, 0.2), "x0_v": (-2.0, 2.0), "wind_e": (-3.0, 3.0)},
                    interpolation="hold", **SHORT)
-    params = np.array([[1.0, -0.5, 0.4] * 3, [-0.6, 1.0, -1.0] * 3])
+    params = np.array([[1.0, -0.5, 0.4], [-0.6, 1.0, -1.0]])     # run constants: once each
+    assert env.param_dim == 3
     values, infos = env.evaluate(params, seed=2, return_info=True)
     H = default_envelope()
     w2 = H.width[:9] ** 2
@@ -123,12 +170,14 @@ def test_uas_vector_env_matches_single(env_id):
     venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", **SHORT)
     venv.reset(seed=5)
     dim = venv.single_action_space.shape[0]
-    actions = np.random.default_rng(2).uniform(-1, 1, (SHORT["n_segments"], n_envs, dim))
+    # small actions: every run stays inside H for the whole episode (no autoreset mid-way)
+    actions = np.random.default_rng(2).uniform(-0.05, 0.05, (SHORT["n_segments"], n_envs, dim))
     total = np.zeros(n_envs)
     for a in actions:
         _, rewards, terminated, _, infos = venv.step(a)
         total += rewards
-    expected = venv.unwrapped.evaluate(actions.transpose(1, 0, 2).reshape(n_envs, -1), seed=5)
+    base = venv.unwrapped.env
+    expected = base.evaluate(actions.transpose(1, 0, 2).reshape(n_envs, -1)[:, base.live], seed=5)
     np.testing.assert_allclose(infos["objective"][terminated], expected[terminated], rtol=1e-10)
     np.testing.assert_allclose(total, expected, rtol=1e-9)
     if env_id == "lftgym/Coverage-v0":        # per-row in-envelope samples, as an object array
@@ -146,3 +195,21 @@ def test_uas_bad_configuration():
         Coverage(initial_states=("alpha",), **SHORT)
     with pytest.raises(ShapeError, match="nx=12"):
         ErrorGain(model=PolyLPV(["p"], {(0,): np.zeros((2, 3))}, nx=2, nu=1), **SHORT)
+    with pytest.raises(ConfigError, match="excludes the trim point in \\['u'\\]"):
+        ErrorGain(envelope=default_envelope().__class__({**default_envelope().bounds(), "u": (26.0, 28.0)}),
+                  **SHORT)
+    with pytest.raises(ConfigError, match="unknown UAS pair kind"):
+        ErrorGain(kind="full", **SHORT)
+
+
+def test_uas_bad_actions_and_batches():
+    env = ErrorGain(**SHORT)
+    env.reset(seed=0)
+    for bad, match in ((np.zeros((2, 9)), "shape"), (np.full(18, np.nan), "NaN"),
+                       (np.zeros(18, complex), "real"), (np.zeros(14), "shape")):
+        with pytest.raises(ShapeError, match=match):
+            env.step(bad)
+    for bad, match in ((np.zeros((0, env.param_dim)), "empty"), (np.zeros((2, 7)), "shape"),
+                       (np.array([["a"] * env.param_dim]), "real")):
+        with pytest.raises(ShapeError, match=match):
+            env.evaluate(bad)

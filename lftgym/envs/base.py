@@ -15,6 +15,19 @@ not searched, drawn once per run and shared by every row of a batch: common rand
 row), ``_objective`` (objective and its parts from the running sums) and ``_observe_state``
 (normalised current state of the simulated system(s)).
 
+Validity (the envelope as a constraint): a subclass may mark, per sample, where a run stops being
+a valid witness (it left the envelope H, its model's scheduling left the bounds the IQC analysis
+is given, or it diverged): ``SegmentResult.ended`` and ``reason``. The run then counts only up to
+the last valid sample (the subclass's sums cover those samples only) and its episode ends there,
+with ``info["invalid"]`` naming the reason. This keeps the objective informative near the edge of
+H and keeps every objective a valid lower bound: by causality the prefix of a run is the response
+to the truncated input, which is a trajectory inside H.
+
+Parameters: the flat parameter vector of :meth:`FalsificationEnv.evaluate` holds the live entries
+of the actions only: a run constant (:class:`lftgym.envs.signals.Signal`) appears once (the first
+control point of the first action), so no parameter is without effect. An action (``step``) still
+has the full ``action_dim`` entries; those of run constants after the first are ignored.
+
 Divergence: a row whose segment produced a non-finite value, or that the subclass flags as
 diverged, keeps the objective it had after its last finite segment (that is the documented value
 of a diverged run), its state is replaced by a fresh initial state so that no NaN spreads, and its
@@ -62,6 +75,11 @@ class SegmentResult:
         Per-sample data to hand back in ``info["samples"]`` (rows of ``keep`` only).
     keep : array of bool (batch, steps), optional
         Which samples to keep.
+    ended : array of bool (batch,), optional
+        Rows whose run stopped being a valid witness in this segment; their ``sums`` cover the
+        valid samples only and their episode ends here (see the module docstring).
+    reason : array of str (batch,), optional
+        Why each ended row ended (e.g. ``"left_envelope"``, ``"scheduling"``, ``"diverged"``).
     """
 
     sums: dict[str, np.ndarray]
@@ -69,6 +87,8 @@ class SegmentResult:
     left_envelope: np.ndarray
     samples: dict[str, np.ndarray] | None = None
     keep: np.ndarray | None = None
+    ended: np.ndarray | None = None
+    reason: np.ndarray | None = None
 
 
 def _tree_map(fn, tree: Any, *others: Any) -> Any:
@@ -124,6 +144,8 @@ class Rollout:
     params: np.ndarray = field(init=False)
     diverged: np.ndarray = field(init=False)
     left_envelope: np.ndarray = field(init=False)
+    ended: np.ndarray = field(init=False)
+    reason: list = field(init=False)
     samples: list = field(init=False)
 
     def __post_init__(self) -> None:
@@ -132,16 +154,18 @@ class Rollout:
         self.objective = np.zeros(self.batch)
         self.previous = np.zeros((self.batch, self.env.signals.n_signals))
         self.first = np.zeros((self.batch, self.env.signals.n_signals))
-        self.params = np.zeros((self.batch, self.env.param_dim))
+        self.params = np.zeros((self.batch, self.env.n_segments * self.env.action_dim))   # the actions
         self.diverged = np.zeros(self.batch, dtype=bool)
         self.left_envelope = np.zeros(self.batch, dtype=bool)
+        self.ended = np.zeros(self.batch, dtype=bool)
+        self.reason = [None] * self.batch
         self.samples = [[] for _ in range(self.batch)]
         self.state = self.env._initial(self.batch)
 
     @property
     def done(self) -> np.ndarray:
-        """Rows whose run is over (all segments simulated, or diverged)."""
-        return (self.segment >= self.env.n_segments) | self.diverged
+        """Rows whose run is over (all segments simulated, diverged, or ended as invalid)."""
+        return (self.segment >= self.env.n_segments) | self.diverged | self.ended
 
     def reset_rows(self, rows: np.ndarray) -> None:
         """Start the runs of ``rows`` (a boolean mask) afresh."""
@@ -154,8 +178,10 @@ class Rollout:
             arr[rows] = 0.0
         self.diverged[rows] = False
         self.left_envelope[rows] = False
+        self.ended[rows] = False
         for i in np.flatnonzero(rows):
             self.samples[i] = []
+            self.reason[i] = None
 
     def advance(self, actions: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         """Simulate the next segment of the ``active`` rows; returns their rewards (0 elsewhere).
@@ -165,8 +191,7 @@ class Rollout:
         """
         env = self.env
         active = ~self.done if active is None else active & ~self.done
-        actions = np.asarray(actions, dtype=float).reshape(self.batch, env.action_dim)
-        actions = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)     # NaN actions act as 0
+        actions = np.clip(check_batch(actions, "actions", env.action_dim, rows=self.batch), -1.0, 1.0)
         rewards = np.zeros(self.batch)
         for k in np.unique(self.segment[active]):
             rows = np.flatnonzero(active & (self.segment == k))
@@ -204,6 +229,13 @@ class Rollout:
         self.params[rows, k * env.action_dim:(k + 1) * env.action_dim] = actions
         self.left_envelope[rows] |= ok & np.asarray(result.left_envelope, dtype=bool)
         self.diverged[rows] = bad
+        if result.ended is not None:
+            ended = ok & np.asarray(result.ended, dtype=bool)
+            self.ended[rows] = ended
+            for j in np.flatnonzero(ended):
+                self.reason[rows[j]] = str(result.reason[j])
+        for j in np.flatnonzero(bad):
+            self.reason[rows[j]] = "diverged"
         if self.collect and result.samples is not None:
             keep = result.keep & ok[:, None]       # a diverged segment hands back no samples
             for j in range(n):
@@ -229,14 +261,36 @@ class Rollout:
     def info(self, row: int, final: bool) -> dict:
         """The info dict of one row; the final one carries the objective, its parts and params."""
         info = {"segment": int(self.segment[row]), "diverged": bool(self.diverged[row]),
-                "left_envelope": bool(self.left_envelope[row])}
+                "left_envelope": bool(self.left_envelope[row]), "invalid": self.reason[row]}
         if final:
             info["objective"] = float(self.objective[row])
             info.update({k: float(v[row]) for k, v in self.parts.items()})
-            info["params"] = self.params[row].copy()
+            info["params"] = self.params[row, self.env.live].copy()
             if self.collect:
                 info["samples"] = _concat_samples(self.samples[row])
         return info
+
+
+def check_batch(values, name: str, width: int, *, rows: int | None = None) -> np.ndarray:
+    """``values`` as a float array (batch, width), or the project's ShapeError saying what is wrong.
+
+    Accepts one vector ``(width,)`` (a batch of one). Rejects other shapes (no silent reshape),
+    complex, boolean or non-numeric entries, NaN or inf, and empty batches.
+    """
+    arr = np.asarray(values)
+    if arr.dtype.kind not in "iuf":
+        raise ShapeError(f"{name} must be real numbers, got dtype {arr.dtype}")
+    arr = arr.astype(float)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != width or (rows is not None and arr.shape[0] != rows):
+        want = f"({width},)" if rows == 1 else f"({'batch' if rows is None else rows}, {width})"
+        raise ShapeError(f"{name} must have shape {want}, got {np.shape(values)}")
+    if arr.shape[0] == 0:
+        raise ShapeError(f"{name} is an empty batch; pass at least one row")
+    if not np.all(np.isfinite(arr)):
+        raise ShapeError(f"{name} contain NaN or inf; pass finite values in [-1, 1]")
+    return arr
 
 
 def _concat_samples(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -276,7 +330,9 @@ class FalsificationEnv(gym.Env[np.ndarray, np.ndarray], ABC):
         self.segment_steps = signals.segment_steps
         self.horizon = self.n_segments * self.segment_steps
         self.action_dim = signals.action_dim
-        self.param_dim = self.n_segments * self.action_dim
+        #: which entries of the concatenated actions are parameters (run constants appear once)
+        self.live = signals.live_entries(self.n_segments)
+        self.param_dim = int(self.live.sum())
         self.noise_seed = noise_seed
         self.collect_samples = collect_samples
         self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
@@ -335,29 +391,32 @@ class FalsificationEnv(gym.Env[np.ndarray, np.ndarray], ABC):
         objectives : array (batch,), float64
         infos : list of dict (only with ``return_info``)
         """
-        p = np.asarray(params, dtype=float)
-        if p.ndim == 1:
-            p = p[None, :]
-        if p.ndim != 2 or p.shape[1] != self.param_dim:
-            raise ShapeError(f"params must have shape (batch, {self.param_dim}) or ({self.param_dim},), "
-                             f"got {np.shape(params)}")
-        if not np.all(np.isfinite(p)):
-            raise ShapeError("params contain NaN or inf; pass finite values in [-1, 1]")
-        ro = self.rollout(p.shape[0], seed=seed, collect=return_info and self.collect_samples)
+        actions = self.actions(params)
+        ro = self.rollout(actions.shape[0], seed=seed, collect=return_info and self.collect_samples)
         for k in range(self.n_segments):
-            ro.advance(p[:, k * self.action_dim:(k + 1) * self.action_dim])
+            ro.advance(actions[:, k])
         objectives = ro.objective.astype(np.float64)
         if return_info:
             return objectives, [ro.info(i, True) for i in range(ro.batch)]
         return objectives
 
+    def actions(self, params) -> np.ndarray:
+        """The actions (batch, n_segments, action_dim) of flat parameter vectors (batch, param_dim).
+
+        Entries that are not parameters (run constants after their first control point) are 0;
+        the environment holds the constants at their first value.
+        """
+        p = check_batch(params, "params", self.param_dim)
+        full = np.zeros((p.shape[0], self.n_segments * self.action_dim))
+        full[:, self.live] = p
+        return full.reshape(p.shape[0], self.n_segments, self.action_dim)
+
     def signal_history(self, params) -> np.ndarray:
         """The searched signals' samples over the horizon, shape (batch, horizon, n_signals)."""
-        p = np.atleast_2d(np.asarray(params, dtype=float))
+        actions = np.clip(self.actions(params), -1.0, 1.0)
         chunks, first, previous = [], None, None
         for k in range(self.n_segments):
-            values, first, previous = self.signals.segment_from_actions(
-                p[:, k * self.action_dim:(k + 1) * self.action_dim], first, previous)
+            values, first, previous = self.signals.segment_from_actions(actions[:, k], first, previous)
             chunks.append(values)
         return np.concatenate(chunks, axis=1)
 
@@ -375,6 +434,6 @@ class FalsificationEnv(gym.Env[np.ndarray, np.ndarray], ABC):
         ro = self._rollout
         if bool(ro.done[0]):
             raise ConfigError("the episode is over; call reset() to start a new one")
-        reward = float(ro.advance(np.asarray(action, dtype=float)[None, :])[0])
+        reward = float(ro.advance(check_batch(action, "action", self.action_dim, rows=1))[0])
         terminated = bool(ro.done[0])
         return ro.observation()[0], reward, terminated, False, ro.info(0, terminated)

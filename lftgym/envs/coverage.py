@@ -8,12 +8,33 @@ import numpy as np
 
 from lftgym.envs.base import FalsificationEnv, SegmentResult
 from lftgym.envs.uas_pair import (UAS_BOUNDS, UAS_SIGNALS, uas_absolute, uas_advance, uas_default_envelope,
-                               uas_draw_noise, uas_envelope_columns)
+                                  uas_draw_noise, uas_envelope_columns)
 from lftgym.envs.signals import SignalSet
 from lftgym.errors import ConfigError
 
 #: states whose initial deviation is searched by default (positions only shift the path)
 DEFAULT_INITIAL_STATES = ("p", "q", "r", "u", "v", "w", "phi", "theta", "psi")
+#: standard gravity (m/s^2), for the turn rate of a coordinated turn
+GRAVITY = 9.81
+
+
+def coverage_bounds(envelope, airspeed: float) -> dict[str, tuple[float, float]]:
+    """Default search boxes of the manoeuvre signals of the Coverage env.
+
+    The steady wind as :data:`~lftgym.envs.uas_pair.UAS_BOUNDS`; the flight-path angle within
+    +-``MAX_FPA_DEG`` (the climbs and descents of the flights the default envelope H was
+    derived from, :mod:`lftgym.systems.uas.envelope`); the turn rate of a steady coordinated turn
+    at the smaller of H's two bank-angle bounds, ``tan(phi) = V psi_dot / g``, so that the
+    turns alone stay inside H's bank range (their transients, and the heading they reach, are
+    left to the search: samples outside H do not count).
+    """
+    from lftgym.systems.uas.envelope import MAX_FPA_DEG
+    bounds = envelope.bounds()
+    phi = min(abs(b) for b in bounds["phi"]) if "phi" in bounds else np.pi / 4
+    rate = GRAVITY * np.tan(phi) / airspeed
+    fpa = np.deg2rad(MAX_FPA_DEG)
+    return {**{n: UAS_BOUNDS[n] for n in ("wind_n", "wind_e", "wind_d")}, "fpa": (-fpa, fpa),
+            "turn_rate": (-rate, rate)}
 
 
 class Coverage(FalsificationEnv):
@@ -30,14 +51,18 @@ class Coverage(FalsificationEnv):
     (so that states in rad, rad/s and m/s weigh alike; the paper's ``V_i`` is the unnormalised
     sum), summed over the samples that lie inside the envelope H (all its state and input
     bounds); samples outside H are removed, as in Section VI-2. The final ``info["samples"]``
-    holds the in-envelope samples ``x_bar`` (n, 12) and ``u_bar`` (n, 6) for a coverage database.
+    holds the in-envelope samples ``x_bar`` (n, 12) and ``u_bar`` (n, 6) for a coverage database,
+    with ``step`` (n,): each sample's index in the simulation (so that increments are taken only
+    between samples consecutive in time, not across a stretch outside H).
 
     ## Action Space
 
     ``Box(-1, 1, (n_signals * points,), float32)`` over the signals ``x0_<state>`` (initial
     deviation; run constants set by the first action), ``wind_n, wind_e, wind_d`` (steady NED
-    wind, m/s; run constants) and ``fpa, heading`` (rad; per segment, from the trim values).
-    The entries of run constants in later actions have no effect.
+    wind, m/s; run constants), ``fpa`` (rad, from the trim value) and either ``turn_rate``
+    (rad/s, the default: the reference heading is its integral from the trim heading 0, so a run
+    can turn through the whole heading range of H at a bounded rate) or ``heading`` (rad, the
+    heading itself), per segment. The entries of run constants in later actions have no effect.
 
     ## Observation Space
 
@@ -62,8 +87,12 @@ class Coverage(FalsificationEnv):
     - ``initial_states``: states whose initial deviation is searched (default: all but positions);
       their default box is ``initial_fraction`` (0.25) of the envelope about trim.
     - ``signals``: mapping name -> (lower, upper) replacing the default boxes (names
-      ``x0_<state>``, ``wind_n``, ``wind_e``, ``wind_d``, ``fpa``, ``heading``); a signal left out
-      is not searched and held at 0 (trim).
+      ``x0_<state>``, ``wind_n``, ``wind_e``, ``wind_d``, ``fpa``, ``turn_rate`` or ``heading``);
+      a signal left out is not searched and held at 0 (trim). Default boxes: the steady wind of
+      :data:`~lftgym.envs.uas_pair.UAS_BOUNDS`, the FPA within +-``MAX_FPA_DEG`` (the flights
+      the default envelope was derived from) and the turn rate of a coordinated turn at the
+      envelope's bank-angle bound, ``+- g tan(min |phi bound|) / airspeed``
+      (:func:`coverage_bounds`).
     - ``noise_seed`` (0).
     """
 
@@ -93,16 +122,20 @@ class Coverage(FalsificationEnv):
                 defaults[f"x0_{name}"] = (initial_fraction * (lo - trim[i]), initial_fraction * (hi - trim[i]))
             else:
                 defaults[f"x0_{name}"] = (-initial_fraction, initial_fraction)
-        defaults.update(UAS_BOUNDS)
-        allowed = tuple(f"x0_{s}" for s in STATE_NAMES) + UAS_SIGNALS
+        defaults.update(coverage_bounds(self.envelope, airspeed))
+        allowed = tuple(f"x0_{s}" for s in STATE_NAMES) + UAS_SIGNALS + ("turn_rate",)
         constants = tuple(n for n in allowed if n.startswith("x0_")) + ("wind_n", "wind_e", "wind_d")
+        chosen = defaults if signals is None else dict(signals)
+        if "heading" in chosen and "turn_rate" in chosen:
+            raise ConfigError("search either the heading or the turn rate of the reference, not both")
         signal_set = SignalSet.from_bounds(
-            defaults if signals is None else dict(signals), allowed=allowed, constant=constants,
-            initial={"fpa": float(self.loop.trim.flight_path_angle), "heading": 0.0},
+            chosen, allowed=allowed, constant=constants,
+            initial={"fpa": float(self.loop.trim.flight_path_angle), "heading": 0.0, "turn_rate": 0.0},
             segment_steps=segment_steps, points=points, interpolation=interpolation)
         self._x0_cols = [(j, STATE_NAMES.index(n[3:])) for j, n in enumerate(signal_set.names)
                          if n.startswith("x0_")]
-        self._signal_cols = {n: signal_set.names.index(n) for n in UAS_SIGNALS if n in signal_set.names}
+        self._signal_cols = {n: signal_set.names.index(n) for n in UAS_SIGNALS + ("turn_rate",)
+                             if n in signal_set.names}
         x_cols = self._cols[self._states]
         self._weights = 1.0 / np.maximum(self.envelope.width[self._states], 1e-12) ** 2
         self._x_cols = x_cols
@@ -113,8 +146,13 @@ class Coverage(FalsificationEnv):
         super().__init__(signals=signal_set, n_segments=n_segments, obs_state_dim=x_cols.size,
                          n_norms=2, noise_seed=noise_seed, collect_samples=True)
 
+    def deviation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of the envelope's state variables as deviations from trim."""
+        return (self.envelope.lower[self._states] - self._obs_trim,
+                self.envelope.upper[self._states] - self._obs_trim)
+
     def _draw_noise(self, rng):
-        return uas_draw_noise(rng, self.horizon, self.loop.n_meas)
+        return uas_draw_noise(rng, self.horizon, self.loop)
 
     def _initial(self, batch):
         return self.loop.initial_state(batch)
@@ -131,16 +169,22 @@ class Coverage(FalsificationEnv):
                 x0[:, i] = values[:, 0, j]
             state = self.loop.initial_state(batch, x0)
         wind = np.stack([self._signal(values, n)[:, 0] for n in ("wind_n", "wind_e", "wind_d")], axis=1)
-        state, seg = uas_advance(self.loop, state, segment * self.segment_steps, steps,
-                                 fpa=self._signal(values, "fpa"), heading=self._signal(values, "heading"),
-                                 steady_wind=wind, noise=noise)
+        heading = self._signal(values, "heading")
+        if "turn_rate" in self._signal_cols:       # heading(k) = heading(k-1) + dt * turn_rate(k)
+            heading = state.reference.heading[:, None] + self.loop.dt * np.cumsum(
+                self._signal(values, "turn_rate"), axis=1)
+        start = segment * self.segment_steps
+        state, seg = uas_advance(self.loop, state, start, steps, fpa=self._signal(values, "fpa"),
+                                 heading=heading, steady_wind=wind, noise=noise)
         z = uas_absolute(self.loop, seg.x_bar, seg.u_bar, self._cols)
         inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
         spread = np.sum(seg.x_bar[:, :, self._x_cols] ** 2 * self._weights, axis=2)
         sums = {"spread": np.sum(np.where(inside, spread, 0.0), axis=1),
                 "inside": inside.sum(axis=1).astype(float), "samples": np.full(batch, float(steps))}
         result = SegmentResult(sums, seg.diverged, ~inside.all(axis=1),
-                               samples={"x_bar": seg.x_bar, "u_bar": seg.u_bar}, keep=inside)
+                               samples={"x_bar": seg.x_bar, "u_bar": seg.u_bar,
+                                        "step": np.broadcast_to(start + np.arange(steps), (batch, steps))},
+                               keep=inside)
         return state, result
 
     def _objective(self, sums):

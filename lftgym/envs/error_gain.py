@@ -53,15 +53,13 @@ class ErrorGain(FalsificationEnv):
 
     Pairs (``pair``):
 
-    - ``"uas"`` (default): the nonlinear UAS closed loop against the closed loop the IQC analysis
-      sees (EOM replaced by the linearised EOM, m = 0, or a PolyLPV in quasi-LPV form; the other
-      subsystems linearised at trim); ``y = x_bar``. Searched by default: the steady wind
-      ``wind_n, wind_e, wind_d``; optionally the flight-path-angle and heading histories
-      ``fpa, heading``. Turbulence and sensor noise are drawn from the environment's generator
-      at fixed intensity (common random numbers). Well-posedness: ``d`` is the closed loop's
-      scaled disturbance (steady wind + turbulence + sensor noise); since the turbulence and noise
-      enter at fixed intensity, ``||d||`` is bounded below for every searched input, so the ratio
-      stays bounded even when the maneuver (which is not part of ``d``) is searched.
+    - ``"uas"`` (default): the nonlinear UAS closed loop against a model closed loop
+      (:class:`lftgym.envs.uas_pair.UASPair`; ``kind="iqc"``: the loop the IQC analysis sees,
+      ``"eom"``: only the EOM differs, ``"gain"``: the nonlinear loop's own d -> x_bar gain);
+      ``y = x_bar``. Searched by default: every channel of the normalised disturbance ``d``
+      (wind, turbulence, sensor noise; 18 channels) as piecewise-linear signals from 0 with one
+      control point per segment, over straight-and-level flight at trim. A run counts up to its
+      last sample inside the envelope H (and the model's scheduling bounds); see Episode End.
     - ``"lti"``: two discrete LTI systems (``reference``, ``model``); ``d`` is the searched signal
       (one bounded value per channel and segment); an exact answer exists
       (:func:`lftgym.envs.exact_gain`).
@@ -87,14 +85,18 @@ class ErrorGain(FalsificationEnv):
     ## Episode End
 
     Terminates after ``n_segments`` steps, or early when a system diverges (non-finite values or
-    states beyond the pair's bound); a diverged run keeps the ratio of its last finite segment.
+    states beyond the pair's bound; a diverged run keeps the ratio of its last finite segment), or
+    when the run stops being a valid witness (UAS: it left H, or the model's scheduling left its
+    bounds): the ratio is then that of the valid prefix and ``info["invalid"]`` says why.
     Never truncates.
 
     ## Arguments
 
     - ``pair``: see above; further keyword arguments go to the pair (``reference``, ``model``,
       ``system``, ``scheduling``, ``dt``, ``substeps``, ``airspeed``, ``turbulence``, ...).
-    - ``n_segments`` (10), ``segment_steps`` (25): decision steps and samples per step.
+    - ``n_segments`` (10), ``segment_steps`` (25): decision steps and samples per step (the
+      pipeline's UAS default is 12 segments of 5 s: a 60 s horizon, five times the linear loop's
+      slowest time constant).
     - ``signals``: mapping name -> (lower, upper) of the searched signals (default: the pair's).
     - ``points`` (1), ``interpolation`` ("hold" or "linear"; default: "linear" for the UAS,
       "hold" otherwise): the parametrisation per segment.
@@ -130,8 +132,14 @@ class ErrorGain(FalsificationEnv):
     def _advance(self, state, values, segment, noise):
         state, seg = self.pair.advance(state, self.full_signals(values), segment * self.segment_steps,
                                        noise)
-        sums = {"error_sq": np.sum(seg.dy ** 2, axis=(1, 2)), "input_sq": np.sum(seg.d ** 2, axis=(1, 2))}
-        return state, SegmentResult(sums, seg.diverged, seg.left_envelope)
+        if seg.valid is None:
+            sums = {"error_sq": np.sum(seg.dy ** 2, axis=(1, 2)), "input_sq": np.sum(seg.d ** 2, axis=(1, 2))}
+            return state, SegmentResult(sums, seg.diverged, seg.left_envelope)
+        keep = seg.valid[:, :, None]                 # the valid prefix only (module docstring of base)
+        sums = {"error_sq": np.sum(np.where(keep, seg.dy, 0.0) ** 2, axis=(1, 2)),
+                "input_sq": np.sum(np.where(keep, seg.d, 0.0) ** 2, axis=(1, 2))}
+        return state, SegmentResult(sums, seg.diverged, seg.left_envelope, ended=~seg.valid[:, -1],
+                                    reason=seg.reason)
 
     def _objective(self, sums):
         error = np.sqrt(sums["error_sq"])

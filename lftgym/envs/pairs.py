@@ -8,7 +8,13 @@ small protocol :class:`ErrorPair` is all that :class:`lftgym.envs.error_gain.Err
   a signal that is not searched is held at 0 (its nominal value); ``initial_values`` and
   ``constant_signals`` (optional) as in :class:`lftgym.envs.signals.Signal`;
 - ``draw_noise(rng, horizon)``: the randomness that is not searched (common to a batch);
-- ``initial(batch)``, ``advance(state, signals, start, noise)``, ``observe(state)``.
+- ``initial(batch)``, ``advance(state, signals, start, noise)``, ``observe(state)``;
+- optionally, for the gradient-based falsifiers (:mod:`lftgym.envs.gradients`):
+  ``simulate(d, noise)`` (the whole horizon, keeping what the adjoint needs) and
+  ``adjoint(trajectory, cotangent)``, the vector-Jacobian product of the map ``d -> delta y``
+  along the trajectory; ``linear`` says whether that map is linear, and ``gradient_cost`` how
+  many simulations one forward run plus its adjoint count for (measured by
+  ``benchmarks/bench_gradients.py``).
 
 Pairs here: :class:`LTIPair` (two discrete LTI systems, the benchmark with an exact answer) and
 :class:`SmallSystemPair` (a small nonlinear system against its linearisation or a polynomial LPV
@@ -32,17 +38,40 @@ from lftgym.statespace import StateSpace
 from lftgym.systems.small import SmallSystem
 
 Scheduling = Callable[[np.ndarray, np.ndarray], np.ndarray]
+#: the imaginary step of the complex-step derivatives (exact to rounding for analytic maps)
+_COMPLEX_STEP = 1e-30
 
 
 @dataclass
 class PairSegment:
     """One simulated segment of a pair: ``dy`` (batch, steps, ny), ``d`` (batch, steps, nd),
-    ``diverged`` and ``left_envelope`` (batch,) flags."""
+    ``diverged`` and ``left_envelope`` (batch,) flags; optionally ``valid`` (batch, steps), the
+    valid prefix of each row (the envelope as a constraint, :mod:`lftgym.envs.base`), and
+    ``reason`` (batch,), why a row's valid prefix ended ("" where it did not)."""
 
     dy: np.ndarray
     d: np.ndarray
     diverged: np.ndarray
     left_envelope: np.ndarray
+    valid: np.ndarray | None = None
+    reason: np.ndarray | None = None
+
+
+@dataclass
+class PairTrajectory:
+    """A pair simulated over a whole horizon from zero deviation (:meth:`ErrorPair.simulate`).
+
+    ``d`` (batch, N, nd) the input, ``dy`` (batch, N, ny) the output error, ``states`` what the
+    adjoint needs (e.g. the per-sample states, or None), ``diverged`` and ``left_envelope``
+    (batch,) flags, ``noise`` the unsearched randomness used.
+    """
+
+    d: np.ndarray
+    dy: np.ndarray
+    states: Any
+    diverged: np.ndarray
+    left_envelope: np.ndarray
+    noise: Any = None
 
 
 class ErrorPair(ABC):
@@ -57,6 +86,21 @@ class ErrorPair(ABC):
     constant_signals: tuple[str, ...] = ()
     #: the parametrisation used when the environment is not told one
     default_interpolation: str = "hold"
+    #: whether the map d -> delta y is linear (then power and Lanczos iterations are exact)
+    linear: bool = False
+    #: simulations one forward run plus its adjoint count for (None: no adjoint)
+    gradient_cost: int | None = None
+
+    def simulate(self, d: np.ndarray, noise: Any = None) -> PairTrajectory:
+        """Simulate the whole input ``d`` (batch, N, nd) from zero deviation, for :meth:`adjoint`."""
+        raise ConfigError(f"{type(self).__name__} has no adjoint; gradients and the power "
+                          "iteration need an LTIPair or a SmallSystemPair")
+
+    def adjoint(self, trajectory: PairTrajectory, cotangent: np.ndarray) -> np.ndarray:
+        """``(d delta y / d d)^T cotangent`` along ``trajectory``: cotangent (batch, N, ny) of the
+        output error -> cotangent (batch, N, nd) of the input."""
+        raise ConfigError(f"{type(self).__name__} has no adjoint; gradients and the power "
+                          "iteration need an LTIPair or a SmallSystemPair")
 
     def draw_noise(self, rng: np.random.Generator, horizon: int) -> Any:
         """Unsearched randomness over ``horizon`` samples (none by default)."""
@@ -116,6 +160,9 @@ class LTIPair(ErrorPair):
         A row whose state exceeds this magnitude is flagged as diverged.
     """
 
+    #: one forward run and one time-reversed (adjoint) run of the same error system
+    linear, gradient_cost = True, 2
+
     def __init__(self, reference, model, *, input_names: Sequence[str] | None = None,
                  divergence_bound: float = 1e8) -> None:
         ref, mod = as_discrete(reference, "reference"), as_discrete(model, "model")
@@ -162,6 +209,21 @@ class LTIPair(ErrorPair):
 
     def observe(self, state):
         return state["x"] / self._scale
+
+    def simulate(self, d, noise=None):
+        _, seg = self.advance(self.initial(d.shape[0]), d, 0, noise)
+        return PairTrajectory(d, seg.dy, None, seg.diverged, seg.left_envelope, noise)
+
+    def adjoint(self, trajectory, cotangent):
+        """The adjoint (time-reversed) error system: ``lambda(k) = A^T lambda(k+1) + C^T w(k)``,
+        ``g(k) = B^T lambda(k+1) + D^T w(k)`` from ``lambda(N) = 0``; exact, no trajectory needed."""
+        w = np.asarray(cotangent, dtype=float)
+        lam = np.zeros((w.shape[0], self.A.shape[0]))
+        g = w @ self.D
+        for k in range(w.shape[1] - 1, -1, -1):
+            g[:, k] += lam @ self.B
+            lam = lam @ self.A + w[:, k] @ self.C
+        return g
 
 
 def default_scheduling(model: PolyLPV, variable_names: Sequence[str]) -> Scheduling:
@@ -242,11 +304,30 @@ class SmallSystemPair(ErrorPair):
     def _f(self, x, u):
         return self.small.system.f(self.x0 + x, self.u0 + u)
 
+    def step(self, xr: np.ndarray, xm: np.ndarray, u: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One sample of both systems: ``(x_ref(k+1), x_mod(k+1), delta y(k))``.
+
+        The one code path of the pair's physics: :meth:`advance` loops over it and
+        :meth:`adjoint` differentiates it by complex step, so it must stay complex-safe (the
+        small systems' ``f`` and ``h``, RK4 and the PolyLPV step are; a user ``scheduling``
+        must be too).
+        """
+        sys_ = self.small.system
+        xm_next, ym = self._model_step(xm, u)
+        yr = xr if self.compare_state else sys_.h(self.x0 + xr, self.u0 + u) - self.y0
+        dy = yr - (xm if self.compare_state else ym)
+        return rk4_step(self._f, xr, u, self.dt, self.substeps), xm_next, dy
+
     def initial(self, batch: int) -> dict[str, np.ndarray]:
         n = self.small.system.n
         return {"x_ref": np.zeros((batch, n)), "x_mod": np.zeros((batch, n))}
 
     def advance(self, state, signals, start, noise):
+        return self._run(state, signals, None)
+
+    def _run(self, state, signals, states: np.ndarray | None):
+        """Simulate ``signals``; store the states before each sample in ``states`` if given."""
         sys_, env = self.small.system, self.small.envelope
         xr, xm = state["x_ref"], state["x_mod"]
         batch, steps = signals.shape[:2]
@@ -256,15 +337,46 @@ class SmallSystemPair(ErrorPair):
         lower, upper = env.lower[self._env_idx], env.upper[self._env_idx]
         for k in range(steps):
             u = signals[:, k]
+            if states is not None:
+                states[:, k] = np.concatenate([xr, xm], axis=1)
             z = np.concatenate([self.x0 + xr, self.u0 + u], axis=1)
             left |= np.any((z < lower) | (z > upper), axis=1)
-            xm_next, ym = self._model_step(xm, u)
-            yr = xr if self.compare_state else sys_.h(self.x0 + xr, self.u0 + u) - self.y0
-            dy[:, k] = yr - (xm if self.compare_state else ym)
-            xr, xm = rk4_step(self._f, xr, u, self.dt, self.substeps), xm_next
+            xr, xm, dy[:, k] = self.step(xr, xm, u)
             peak = np.maximum(peak, np.max(np.maximum(np.abs(xr), np.abs(xm)) / self._limit, axis=1))
         diverged = ~(peak <= 1.0)
         return {"x_ref": xr, "x_mod": xm}, PairSegment(dy, signals, diverged, left)
+
+    @property
+    def gradient_cost(self) -> int:
+        """Forward run, ``2 n + nu`` complex-step directions of the step map and the reverse
+        recursion, each counted as one simulation (``benchmarks/bench_gradients.py`` measures it)."""
+        return 2 + 2 * self.small.system.n + self.small.system.nu
+
+    def simulate(self, d, noise=None):
+        d = np.asarray(d, dtype=float)
+        states = np.empty(d.shape[:2] + (2 * self.small.system.n,))
+        _, seg = self._run(self.initial(d.shape[0]), d, states)
+        return PairTrajectory(d, seg.dy, states, seg.diverged, seg.left_envelope, noise)
+
+    def adjoint(self, trajectory, cotangent):
+        """Reverse recursion through the Jacobians of :meth:`step`, each taken by complex step
+        (exact to rounding) at the stored states: ``g(k) = F_u^T lambda(k+1) + H_u^T w(k)``,
+        ``lambda(k) = F_x^T lambda(k+1) + H_x^T w(k)`` from ``lambda(N) = 0``."""
+        n, nu = self.small.system.n, self.small.system.nu
+        w = np.asarray(cotangent, dtype=float)
+        d, states = trajectory.d, trajectory.states
+        batch, steps = d.shape[:2]
+        m = 2 * n + nu
+        probe = 1j * _COMPLEX_STEP * np.eye(m)
+        lam = np.zeros((batch, 2 * n))
+        g = np.empty((batch, steps, nu))
+        for k in range(steps - 1, -1, -1):
+            z = (np.concatenate([states[:, k], d[:, k]], axis=1)[:, None, :] + probe).reshape(-1, m)
+            xr, xm, dy = self.step(z[:, :n], z[:, n:2 * n], z[:, 2 * n:])
+            jac = np.concatenate([xr, xm, dy], axis=1).imag.reshape(batch, m, -1) / _COMPLEX_STEP
+            cot = np.einsum("bjo,bo->bj", jac, np.concatenate([lam, w[:, k]], axis=1))
+            lam, g[:, k] = cot[:, :2 * n], cot[:, 2 * n:]
+        return g
 
     def observe(self, state):
         return np.concatenate([state["x_ref"] / self._half, state["x_mod"] / self._half], axis=1)

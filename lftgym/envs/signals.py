@@ -8,7 +8,8 @@ depend on the control points of segments 0..k only (segment k ramps from the las
 of segment k - 1, or from the signal's ``initial`` value, to its own points), so an agent that
 chooses segment by segment sees the same signal as a black-box search over the flat vector.
 A signal may be a run constant (an initial condition, a steady wind): the first action's first
-control point sets it for the whole run, and its entries in later actions have no effect.
+control point sets it for the whole run, and its other entries have no effect (they are left out
+of the flat parameter vector, :meth:`SignalSet.live_entries`).
 """
 
 from __future__ import annotations
@@ -132,6 +133,17 @@ class SignalSet:
         """Entries of one action: signals x control points per segment."""
         return self.n_signals * self.points
 
+    def live_entries(self, n_segments: int) -> np.ndarray:
+        """Which entries of ``n_segments`` concatenated actions have an effect (bool, flat).
+
+        All of them but the run constants' entries after their first control point of the first
+        action: a run constant appears once in a flat parameter vector.
+        """
+        per_signal = np.ones((n_segments, self.n_signals, self.points), dtype=bool)
+        per_signal[:, self.constant, :] = False
+        per_signal[0, self.constant, 0] = True
+        return per_signal.reshape(-1)
+
     def control_points(self, actions: np.ndarray) -> np.ndarray:
         """Map actions in [-1, 1] (clipped) to control points, shape (batch, n_signals, points)."""
         a = np.clip(np.asarray(actions, dtype=float), -1.0, 1.0)
@@ -191,3 +203,63 @@ class SignalSet:
         frac = t - j
         values = knots[:, :, j] * (1.0 - frac) + knots[:, :, j + 1] * frac
         return values.transpose(0, 2, 1)
+
+    # ---- transposes (vector-Jacobian products) of the parametrisation -----------------------
+    def interpolation_weights(self) -> np.ndarray:
+        """The matrix ``W`` (segment_steps, points + 1) of :meth:`segment`: sample ``i`` of a
+        signal is ``W[i] @ [previous, points...]`` (column 0 weighs the previous segment's last
+        control point; it is zero for held signals)."""
+        steps, p = self.segment_steps, self.points
+        W = np.zeros((steps, p + 1))
+        if self.interpolation == "hold":
+            W[np.arange(steps), 1 + np.arange(steps) // (steps // p)] = 1.0
+            return W
+        t = np.arange(steps) * (p / steps)
+        j = np.minimum(np.floor(t).astype(int), p - 1)
+        frac = t - j
+        W[np.arange(steps), j] = 1.0 - frac
+        W[np.arange(steps), j + 1] += frac
+        return W
+
+    def segment_from_actions_transpose(self, actions: np.ndarray, cot_values: np.ndarray,
+                                       cot_last: np.ndarray, cot_first: np.ndarray, *,
+                                       first_segment: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The transpose of :meth:`segment_from_actions` (reverse mode, one segment).
+
+        Parameters
+        ----------
+        actions : array (batch, action_dim)
+            The segment's actions (where the clipping is differentiated: its derivative is 1 for
+            ``|a| <= 1`` and 0 outside, so a projected ascent sees the interior slope on the bound).
+        cot_values : array (batch, segment_steps, n_signals)
+            Cotangent of the segment's samples.
+        cot_last : array (batch, n_signals)
+            Cotangent of the returned last control points (the next segment's ``previous``).
+        cot_first : array (batch, n_signals)
+            Cotangent of the run constants' values accumulated from the later segments.
+        first_segment : bool
+            Whether this is segment 0 (where ``first`` and the start values are set).
+
+        Returns
+        -------
+        cot_actions : array (batch, action_dim)
+        cot_previous : array (batch, n_signals)
+            Cotangent of ``previous`` (zero for the first segment, whose start values it absorbs).
+        cot_first : array (batch, n_signals)
+            ``cot_first`` plus this segment's contribution through :meth:`hold_constants`.
+        """
+        knots = np.einsum("bis,ik->bsk", cot_values, self.interpolation_weights())
+        cot_points, cot_previous = knots[:, :, 1:].copy(), knots[:, :, 0]
+        cot_points[:, :, -1] += cot_last
+        if first_segment:     # transpose of start_values: the first control point or a constant
+            starts = np.isnan(self._initial) | self.constant
+            cot_points[:, :, 0] += np.where(starts, cot_previous, 0.0)
+            cot_previous = np.zeros_like(cot_previous)
+        cot_first = cot_first + np.where(self.constant, cot_points.sum(axis=2), 0.0)
+        cot_points = np.where(self.constant[None, :, None], 0.0, cot_points)
+        if first_segment:     # transpose of first = points[:, :, 0]
+            cot_points[:, :, 0] += cot_first
+        a = np.asarray(actions, dtype=float).reshape(cot_points.shape)
+        half = 0.5 * (self.upper - self.lower)
+        cot_actions = np.where(np.abs(a) <= 1.0, half[:, None] * cot_points, 0.0)
+        return cot_actions.reshape(a.shape[0], -1), cot_previous, cot_first

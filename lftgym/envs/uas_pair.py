@@ -1,13 +1,21 @@
-"""The UAS error pair: the nonlinear closed loop against the model closed loop (the case study's eq. (14)).
+"""The UAS pairs: the nonlinear closed loop against a model closed loop (eq. (14)), or alone.
+
+What is searched is the closed loop's normalised disturbance ``d`` itself (18 channels, units in
+:mod:`lftgym.systems.uas.closed_loop`), over a fixed, stated scenario: straight-and-level flight
+at trim (reference flight-path angle and heading held at their trim values). The envelope H is
+a constraint (:mod:`lftgym.envs.base`): a run counts up to its last sample with the reference
+loop inside H and, for an LPV model, the model's scheduling inside the bounds the IQC analysis is
+given.
 
 Also the pieces the UAS environments share (the Coverage env uses them too): the envelope columns
-of the EOM variables, absolute values from deviations, the run's common noise and the segment call.
-The UAS case study is imported only when a pair is built.
+of the EOM variables, absolute values from deviations, the run's physical noise and the segment
+call. The UAS case study is imported only when a pair is built.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -16,12 +24,32 @@ from lftgym.errors import ConfigError, ShapeError
 from lftgym.polylpv import PolyLPV
 
 
+#: the Coverage env's manoeuvre signals and their default boxes: steady wind (m/s) as in the
+#: default envelope's scenarios (horizontal up to 3 m/s), FPA and heading (rad) moderate enough
+#: that the default tracking controller follows segment-to-segment changes
 UAS_SIGNALS = ("wind_n", "wind_e", "wind_d", "fpa", "heading")
-#: default search box of the UAS signals: steady wind (m/s) as in the default envelope's
-#: scenarios (horizontal up to 3 m/s), FPA and heading (rad) moderate enough that the default
-#: tracking controller follows segment-to-segment changes (wider boxes make many runs diverge)
 UAS_BOUNDS = {"wind_n": (-3.0, 3.0), "wind_e": (-3.0, 3.0), "wind_d": (-1.0, 1.0),
               "fpa": (-0.05, 0.05), "heading": (-0.2, 0.2)}
+
+#: default search box |d_i| <= box of the normalised disturbance, by channel group: wind 10 m/s
+#: (vertical 5 m/s), turbulence 10 (a slow d_turb of 10 is a gust of about 24 m/s at light
+#: intensity), sensor noise 200 sigma (a slow attitude error of 0.5 rad). Wide enough that the
+#: search reaches the edge of H in every direction; runs that leave H count only up to there.
+DISTURBANCE_BOX = {"wind_n": 10.0, "wind_e": 10.0, "wind_d": 5.0, "turb": 10.0, "noise": 200.0}
+
+#: the kinds of UAS pair (see :class:`UASPair`)
+PAIR_KINDS = ("iqc", "eom", "gain")
+
+
+def disturbance_bounds(names) -> dict[str, tuple[float, float]]:
+    """The default box ``(-b, b)`` of each disturbance channel in ``names`` (:data:`DISTURBANCE_BOX`)."""
+    out = {}
+    for name in names:
+        b = DISTURBANCE_BOX.get(name, DISTURBANCE_BOX.get(name.split("_")[0]))
+        if b is None:
+            raise ConfigError(f"no default box for disturbance channel {name!r}")
+        out[name] = (-b, b)
+    return out
 
 
 def uas_envelope_columns(envelope) -> np.ndarray:
@@ -40,10 +68,11 @@ def uas_absolute(loop, x_bar: np.ndarray, u_bar: np.ndarray, cols: np.ndarray) -
     return z[..., cols]
 
 
-def uas_draw_noise(rng: np.random.Generator, horizon: int, n_meas: int) -> dict[str, np.ndarray]:
-    """Standard normal turbulence (horizon, 3) and sensor noise (horizon, n_meas) of one run."""
-    return {"turbulence": rng.standard_normal((horizon, 3)),
-            "sensor": rng.standard_normal((horizon, n_meas))}
+def uas_draw_noise(rng: np.random.Generator, horizon: int, loop) -> dict[str, np.ndarray]:
+    """The physical turbulence (horizon, 3) and sensor noise (horizon, 12) of one run, in d's units."""
+    from lftgym.systems.uas.closed_loop import physical_disturbance
+    turbulence, sensor = physical_disturbance(rng, (horizon,), loop.dt)
+    return {"turbulence": turbulence, "sensor": sensor}
 
 
 def uas_advance(loop, state, start: int, steps: int, *, fpa, heading, steady_wind, noise):
@@ -61,92 +90,156 @@ def uas_default_envelope():
     return default_envelope()
 
 
+def first_invalid(checks: Sequence[tuple[str, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """The valid prefix of each row and why it ended.
+
+    Parameters
+    ----------
+    checks : sequence of (reason, ok)
+        ``ok`` (batch, steps) bool: where the sample passes that check; checked in this order.
+
+    Returns
+    -------
+    valid : (batch, steps) bool
+        True up to (excluding) the first sample that fails any check.
+    reason : (batch,) str
+        The first failing check's reason at that sample ("" where no sample failed).
+    """
+    ok = np.logical_and.reduce([c for _, c in checks])
+    valid = np.logical_and.accumulate(ok, axis=1)
+    first = np.argmin(valid, axis=1)                     # first False (0 if all True: masked below)
+    rows = np.arange(ok.shape[0])
+    reason = np.full(ok.shape[0], "", dtype=object)
+    for name, c in reversed(checks):                      # the earliest check in the order wins
+        reason = np.where(~c[rows, first], name, reason)
+    return valid, np.where(valid[:, -1], "", reason)
+
+
 class UASPair(ErrorPair):
-    """The nonlinear UAS closed loop against the model closed loop that the IQC analysis sees.
+    """The nonlinear UAS closed loop against a model closed loop, driven by the searched d.
 
-    The reference is ``ClosedLoop()`` (nonlinear EOM, aerodynamics, propulsion, actuators); the
-    model is ``ClosedLoop(eom_step=..., linear_subsystems=True)``: the EOM replaced by its
+    The reference is ``ClosedLoop()`` (nonlinear EOM, aerodynamics, propulsion, actuators). The
+    model loop has the same controller, wind filters and sensors, and its EOM replaced by the
     discrete linearisation ``A_d x_bar + B_d u_bar`` (``model="linear"``, m = 0) or by a PolyLPV
-    stepped quasi-LPV (``rho = scheduling(x_bar, u_bar)`` from the model's own state), and the
-    other subsystems linearised at trim; same controller, wind filters and sensors. Both are
-    driven by the same steady wind, turbulence and sensor noise and the same reference maneuver;
-    the output is ``x_bar`` and ``d`` is the closed loop's scaled disturbance (18 channels).
+    stepped quasi-LPV (``rho = scheduling(x_bar, u_bar)`` from the model's own state). ``kind``:
 
-    Signals: ``wind_n, wind_e, wind_d`` (steady NED wind, m/s; run constants set by the first
-    action) and ``fpa, heading`` (reference flight-path angle and heading, rad; start at the
-    trim values and, by default, are interpolated linearly between control points, so the turn
-    rate stays finite). The wind is held over each closed-loop segment call; with the default
-    run-constant wind it is steady over the whole run. Turbulence and sensor noise: standard normal sequences drawn once per run from
-    the environment's generator at the loop's fixed intensity (common to all rows).
+    - ``"iqc"``: the model loop is the system the IQC analysis sees: also the aerodynamics,
+      propulsion, actuators (unsaturated) and wind rotation linearised at trim
+      (``ClosedLoop(linear_subsystems=True)``). Its bound is the Delta_E the IQC uses, so that the
+      nonlinear loop lies inside {LFT, Delta_E}.
+    - ``"eom"``: both loops share the nonlinear subsystems; only the EOM differs (the PNLSS plus
+      reduction error that the paper's Delta_E accounts for, Section VI-3).
+    - ``"gain"``: no model; ``delta y`` is the reference's own ``x_bar`` (the nonlinear loop's
+      gain from d to x_bar, the lower end of the sandwich).
+
+    The output is ``x_bar`` (12) and ``d`` (18 channels, normalised; names
+    :attr:`ClosedLoop.disturbance_names`) is the searched signal itself; channels not searched
+    are 0. Scenario: straight-and-level flight at trim. A sample is valid while the reference's
+    envelope variables lie in ``envelope`` and, with ``scheduling_bounds``, the model's
+    scheduling lies in them; both loops finite.
 
     Parameters
     ----------
     airspeed, dt, turbulence :
-        As for :class:`lftgym.systems.uas.closed_loop.ClosedLoop`.
+        As for :class:`lftgym.systems.uas.closed_loop.ClosedLoop` (``turbulence`` sets the
+        Dryden filters' sigmas, so the physical scale of the turbulence channels).
     model : "linear" or PolyLPV
         The EOM model (a PolyLPV with nx = 12, nu = 6 acting on deviations).
     scheduling : callable, optional
         ``(x_bar, u_bar) -> rho``; default: the deviations named by the PolyLPV's parameters.
+    scheduling_bounds : (lower, upper), optional
+        Bounds of the model's scheduling vector (the SLTV ranges the IQC analysis is given).
+    kind : {"iqc", "eom", "gain"}
     envelope : Envelope, optional
         The envelope H over absolute EOM states and inputs (default
-        :func:`lftgym.systems.uas.default_envelope`): the observation maps its state variables
-        onto [-1, 1] and ``left_envelope`` flags reference samples outside it.
+        :func:`lftgym.systems.uas.default_envelope`); it must contain the trim point.
     """
 
     def __init__(self, *, airspeed: float = 25.0, dt: float = 0.02, turbulence="light",
                  model: str | PolyLPV = "linear", scheduling: Scheduling | None = None,
-                 envelope=None) -> None:
+                 scheduling_bounds=None, kind: str = "iqc", envelope=None) -> None:
         from lftgym.systems.uas.closed_loop import ClosedLoop, linear_eom_step
         from lftgym.systems.uas.eom import INPUT_NAMES, STATE_NAMES
+        if kind not in PAIR_KINDS:
+            raise ConfigError(f"unknown UAS pair kind {kind!r}; use one of {PAIR_KINDS}")
+        self.kind = kind
         self.reference = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence)
-        if isinstance(model, str):
-            if model != "linear":
-                raise ConfigError(f"unknown model {model!r}; use 'linear' or a PolyLPV")
-            step = linear_eom_step(airspeed, dt)
-        elif isinstance(model, PolyLPV):
-            if model.nx != 12 or model.nu != 6:
-                raise ShapeError(f"the PolyLPV must model the EOM (nx=12, nu=6), got nx={model.nx}, "
-                                 f"nu={model.nu}")
-            rho = scheduling or default_scheduling(model, STATE_NAMES + INPUT_NAMES)
-            step = lambda x, u: model.step(x, u, rho(x, u))[0]  # noqa: E731
-        else:
-            raise ConfigError(f"model must be 'linear' or a PolyLPV, got {type(model).__name__}")
-        self.model = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence, eom_step=step,
-                                linear_subsystems=True)
-        self.dt = self.reference.dt
-        self.signal_names = UAS_SIGNALS
-        self.default_bounds = dict(UAS_BOUNDS)
-        self.initial_values = {"fpa": float(self.reference.trim.flight_path_angle), "heading": 0.0}
-        self.constant_signals = ("wind_n", "wind_e", "wind_d")
-        self.default_interpolation = "linear"       # a held heading would jump: infinite turn rate
         self.envelope = uas_default_envelope() if envelope is None else envelope
         self._cols = uas_envelope_columns(self.envelope)
+        at_trim = uas_absolute(self.reference, np.zeros(12), np.zeros(6), self._cols)
+        if not self.envelope.contains(at_trim[None])[0]:
+            outside = [n for n, v, lo, hi in zip(self.envelope.names, at_trim, self.envelope.lower,
+                                                 self.envelope.upper) if not lo <= v <= hi]
+            raise ConfigError(f"the envelope excludes the trim point in {outside}; widen it so that "
+                              "it contains the operating point")
+        self._rho = None
+        self.model = None
+        if kind != "gain":
+            if isinstance(model, str):
+                if model != "linear":
+                    raise ConfigError(f"unknown model {model!r}; use 'linear' or a PolyLPV")
+                step = linear_eom_step(airspeed, dt)
+            elif isinstance(model, PolyLPV):
+                if model.nx != 12 or model.nu != 6:
+                    raise ShapeError(f"the PolyLPV must model the EOM (nx=12, nu=6), got nx={model.nx}, "
+                                     f"nu={model.nu}")
+                rho = scheduling or default_scheduling(model, STATE_NAMES + INPUT_NAMES)
+                self._rho = rho
+                step = lambda x, u: model.step(x, u, rho(x, u))[0]  # noqa: E731
+            else:
+                raise ConfigError(f"model must be 'linear' or a PolyLPV, got {type(model).__name__}")
+            self.model = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence, eom_step=step,
+                                    linear_subsystems=kind == "iqc")
+        self._bounds = None
+        if scheduling_bounds is not None:
+            lo, hi = (np.asarray(b, dtype=float) for b in scheduling_bounds)
+            if self._rho is None:
+                raise ConfigError("scheduling_bounds need a PolyLPV model (the linear model has no scheduling)")
+            if lo.shape != hi.shape or np.any(lo > hi):
+                raise ConfigError(f"scheduling_bounds must be (lower, upper) of equal shape with lower <= "
+                                  f"upper, got {lo} and {hi}")
+            self._bounds = (lo, hi)
+        self.dt = self.reference.dt
+        self.signal_names = self.reference.disturbance_names
+        self.default_bounds = disturbance_bounds(self.signal_names)
+        self.initial_values = dict.fromkeys(self.signal_names, 0.0)     # d ramps up from 0 (trim)
+        self.default_interpolation = "linear"
+        self._trim_fpa = float(self.reference.trim.flight_path_angle)
         self._states = self._cols < 12
         self._half = np.maximum(0.5 * self.envelope.width, 1e-12)
-        self.obs_dim = 2 * int(self._states.sum())
-
-    def draw_noise(self, rng, horizon):
-        return uas_draw_noise(rng, horizon, self.reference.n_meas)
+        self.obs_dim = (1 if self.model is None else 2) * int(self._states.sum())
 
     def initial(self, batch):
-        return {"ref": self.reference.initial_state(batch), "mod": self.model.initial_state(batch)}
+        state = {"ref": self.reference.initial_state(batch)}
+        if self.model is not None:
+            state["mod"] = self.model.initial_state(batch)
+        return state
 
-    def _run(self, loop, state, signals, start, noise):
-        return uas_advance(loop, state, start, signals.shape[1], fpa=signals[:, :, 3],
-                           heading=signals[:, :, 4], steady_wind=signals[:, :, :3].mean(axis=1),
-                           noise=noise)
+    def _run(self, loop, state, d):
+        steps = d.shape[1]
+        return loop.advance(state, steps=steps, fpa=self._trim_fpa, heading=0.0, steady_wind=d[:, :, :3],
+                            turbulence_noise=d[:, :, 3:6], sensor_noise=d[:, :, 6:])
 
     def advance(self, state, signals, start, noise):
-        ref_state, ref_seg = self._run(self.reference, state["ref"], signals, start, noise)
-        mod_state, mod_seg = self._run(self.model, state["mod"], signals, start, noise)
+        ref_state, ref_seg = self._run(self.reference, state["ref"], signals)
         z = uas_absolute(self.reference, ref_seg.x_bar, ref_seg.u_bar, self._cols)
-        left = ~np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=(1, 2))
-        return ({"ref": ref_state, "mod": mod_state},
-                PairSegment(ref_seg.x_bar - mod_seg.x_bar, ref_seg.d, ref_seg.diverged | mod_seg.diverged,
-                            left))
+        inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
+        finite = np.all(np.isfinite(ref_seg.x_bar), axis=2)
+        new_state, dy, diverged = {"ref": ref_state}, ref_seg.x_bar, ref_seg.diverged
+        checks = [("diverged", finite), ("left_envelope", inside)]
+        if self.model is not None:
+            mod_state, mod_seg = self._run(self.model, state["mod"], signals)
+            new_state["mod"], dy = mod_state, ref_seg.x_bar - mod_seg.x_bar
+            diverged = diverged | mod_seg.diverged
+            checks[0] = ("diverged", finite & np.all(np.isfinite(mod_seg.x_bar), axis=2))
+            if self._bounds is not None:
+                rho = self._rho(mod_seg.x_bar, mod_seg.u_bar)
+                checks.append(("scheduling", np.all((rho >= self._bounds[0]) & (rho <= self._bounds[1]), axis=2)))
+        valid, reason = first_invalid(checks)
+        return new_state, PairSegment(dy, signals, diverged & valid[:, -1], ~inside.all(axis=1), valid, reason)
 
     def observe(self, state):
         cols, trim = self._cols[self._states], self.reference.trim.x
         center, half = self.envelope.center[self._states], self._half[self._states]
-        return np.concatenate([(state["ref"].x_bar[:, cols] + trim[cols] - center) / half,
-                               (state["mod"].x_bar[:, cols] + trim[cols] - center) / half], axis=1)
+        loops = [state["ref"]] + ([state["mod"]] if self.model is not None else [])
+        return np.concatenate([(s.x_bar[:, cols] + trim[cols] - center) / half for s in loops], axis=1)

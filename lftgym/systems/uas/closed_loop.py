@@ -19,15 +19,33 @@ straight-and-level trim path, ``x_trim(t) = x_trim + t f(x_trim, u_trim)``. Posi
 ``f``, so ``x_bar(k+1) = x_bar(k) + ...`` is time invariant and its linearisation is exactly
 ``A_d x_bar + B_d u_bar`` of the paper's eq. (4).
 
-Disturbance ``d(k)`` (``n_disturbance = 18`` channels, names in :attr:`ClosedLoop.disturbance_names`):
-the steady wind (3, NED, m/s); the Dryden driving noise ``n_t`` (3, unit variance); the sensor
-noise ``n_s`` (12, one per measured state, in the state's units, i.e. a unit normal times the
-sigma of :data:`MEASUREMENT_NAMES` from :class:`~lftgym.systems.uas.sensors.SensorNoise`: gyro
-sigma on the rates, the airspeed-from-differential-pressure sigma on the body velocities,
-``0.0025`` rad (the accelerometer's 0.0025 g) on the attitude, the GPS sigmas on the position).
-The Dryden filters are discretised with the noise held over each sample (ZOH of the continuous
-filters driven by ``sqrt(pi / dt) n_t``): three driving channels as in the paper (whose d had
-3 + 3 + 7 channels), stationary gust variances within 1 % of ``sigma^2`` at ``dt = 0.02``.
+Disturbance ``d(k)`` (``n_disturbance = 18`` channels, names in :attr:`ClosedLoop.disturbance_names`),
+normalised: each channel in units of its physical intensity, so that gamma and every falsified
+``||y|| / ||d||`` are in these units (the IQC's linear loop, :meth:`ClosedLoop.linear_interconnection`,
+uses the same definition):
+
+=================  ============================================  ====================================
+channels           unit of d                                     physical scale (what d = 1 means)
+=================  ============================================  ====================================
+``wind_n/e/d``     m/s (NED wind, may vary from sample to        1 m/s of wind
+                   sample; "steady" when held)
+``turb_u/v/w``     per unit continuous-time white-noise          the Dryden filters ``H(s)`` of
+                   intensity: ``d`` is the input of the          :mod:`~lftgym.systems.uas.wind`
+                   Dryden filters ``H(s)`` (held over each       reach their sigmas (light, moderate)
+                   sample)                                       for white ``d`` of intensity pi,
+                                                                 i.e. samples ``sqrt(pi / dt) N(0, 1)``
+``noise_<state>``  per unit sigma of that sensor (the sigma      ``sigma_i``: gyro on the rates,
+                   multiplies inside the loop)                   airspeed-from-differential-pressure
+                                                                 on the body velocities, 0.0025 rad
+                                                                 (the accelerometer's 0.0025 g) on
+                                                                 the attitude, GPS on the position
+=================  ============================================  ====================================
+
+:func:`physical_disturbance` draws the physical turbulence and sensor noise in these units; a
+discrete signal ``d`` held over each sample of a continuous-time channel has ``||d||_l2 sqrt(dt)``
+as its L2 norm, so the turbulence channels' gains approach those of the continuous filters.
+Three driving channels as in the paper (whose d had 3 + 3 + 7 channels); stationary gust variances
+within 1 % of ``sigma^2`` at ``dt = 0.02``.
 """
 
 from __future__ import annotations
@@ -136,12 +154,24 @@ def linear_eom_step(airspeed: float = 25.0, dt: float = 0.02) -> EomStep:
     return lambda x_bar, u_bar: x_bar @ Ad.T + u_bar @ Bd.T
 
 
+def physical_disturbance(rng: np.random.Generator, shape: tuple[int, ...], dt: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The physical turbulence and sensor noise in the normalised units of ``d`` (module docstring).
+
+    Returns ``(turbulence, sensor)`` of shapes ``shape + (3,)`` and ``shape + (12,)``: the white
+    Dryden driving noise of intensity pi that gives the filters' sigmas (samples
+    ``sqrt(pi / dt) N(0, 1)``) and sensor noise of unit sigma (``N(0, 1)``).
+    """
+    turbulence = np.sqrt(np.pi / dt) * rng.standard_normal(tuple(shape) + (3,))
+    return turbulence, rng.standard_normal(tuple(shape) + (len(MEASUREMENT_NAMES),))
+
+
 def _turbulence(intensity, airspeed: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if intensity is None or intensity == "none":
         intensity = DrydenParams(L_u=200.0, L_v=200.0, L_w=50.0, sigma_u=0.0, sigma_v=0.0, sigma_w=0.0)
     cont = dryden_filter(airspeed, dryden_params(intensity))
     Ad, Bd = zoh(cont.A, cont.B, dt)
-    return Ad, Bd * np.sqrt(np.pi / dt), cont.C
+    return Ad, Bd, cont.C
 
 
 class ClosedLoop:
@@ -289,12 +319,13 @@ class ClosedLoop:
         fpa, heading : scalar, (batch,), (batch, steps) or (batch, n_points)
             Reference flight-path angle and heading (rad): constant, per sample, or control
             points spread linearly over the segment ``[0, steps dt]`` (``n_points != steps``).
-        steady_wind : (batch, 3)
-            Steady wind in NED (m/s), held over the segment.
+        steady_wind : (batch, 3) or (batch, steps, 3)
+            NED wind (m/s), held over the segment or given per sample.
         turbulence_noise : (batch, steps, 3)
-            Standard normal Dryden driving noise.
+            Dryden driving input ``d_turb`` per unit continuous-time intensity (the physical
+            turbulence is :func:`physical_disturbance`'s ``sqrt(pi / dt) N(0, 1)``).
         sensor_noise : (batch, steps, 12)
-            Standard normal measurement noise (scaled here by the sigmas).
+            Measurement noise per unit sigma (scaled here by the sigmas).
 
         Returns
         -------
@@ -307,8 +338,11 @@ class ClosedLoop:
         fpa = self._segment_values(fpa, "fpa", batch, steps)
         heading = self._segment_values(heading, "heading", batch, steps)
         wind = as_finite_array(steady_wind, "steady_wind")
-        if wind.shape != (batch, 3):
-            raise ShapeError(f"steady_wind must have shape ({batch}, 3), got {wind.shape}")
+        if wind.shape == (batch, 3):
+            wind = np.repeat(wind[:, None], steps, axis=1)
+        if wind.shape != (batch, steps, 3):
+            raise ShapeError(f"steady_wind must have shape ({batch}, 3) or ({batch}, {steps}, 3), "
+                             f"got {wind.shape}")
         turb = as_finite_array(turbulence_noise, "turbulence_noise")
         if turb.shape != (batch, steps, 3):
             raise ShapeError(f"turbulence_noise must have shape ({batch}, {steps}, 3), got {turb.shape}")
@@ -316,13 +350,13 @@ class ClosedLoop:
         if noise.shape != (batch, steps, self.n_meas):
             raise ShapeError(f"sensor_noise must have shape ({batch}, {steps}, {self.n_meas}), "
                              f"got {noise.shape}")
-        noise = noise * self.measurement_sigmas
+        physical_noise = noise * self.measurement_sigmas
         ref_state, ref_seg = ref.advance(self.trim, state.reference, fpa, heading, self.dt)
         cos_h, sin_h = np.cos(heading), np.sin(heading)
         # Reference relative to the moving trim, and the noise in the controller's error frame.
         times = (state.step + np.arange(steps)) * self.dt
         ref_bar = ref_seg.state - self.trim_state(times)
-        noise_path = self._to_path_frame(noise.copy(), cos_h, sin_h, wrap=False)
+        noise_path = self._to_path_frame(physical_noise.copy(), cos_h, sin_h, wrap=False)
         drive = turb @ self._Bw.T
 
         x_bar, act, ctrl, eta = state.x_bar, state.actuators, state.controller, state.dryden
@@ -338,7 +372,7 @@ class ClosedLoop:
                 measured[:, 8] = _wrap_angle(measured[:, 8])
                 ctrl_next, command = self.controller.step(ctrl, measured)
                 act_next = self._actuate(act, command)
-                u_bar = self._forces(x_bar, act_next, wind, eta @ self._Cw.T)
+                u_bar = self._forces(x_bar, act_next, wind[:, j], eta @ self._Cw.T)
                 x_next = self._eom_step(x_bar, u_bar)
                 eta_next = eta @ self._Aw.T + drive[:, j]
                 xs[:, j], us[:, j], errs[:, j], acts[:, j] = x_bar, u_bar, err, act_next
@@ -353,7 +387,7 @@ class ClosedLoop:
                     eta_next = np.where(keep, eta, eta_next)
                     us[:, j] = np.where(np.isfinite(u_bar), u_bar, 0.0)
                 x_bar, act, ctrl, eta = x_next, act_next, ctrl_next, eta_next
-        d = np.concatenate([np.repeat(wind[:, None], steps, axis=1), turb, noise], axis=2)
+        d = np.concatenate([wind, turb, noise], axis=2)
         new_state = LoopState(x_bar=x_bar, actuators=act, controller=ctrl, dryden=eta,
                               reference=ref_state, step=state.step + steps, diverged=diverged)
         return new_state, Segment(x_bar=xs, u_bar=us, tracking_error=errs, d=d, actuators=acts,
@@ -392,9 +426,7 @@ class ClosedLoop:
                 raise ShapeError(f"{name} must have shape ({batch}, n_points), got {points.shape}")
             histories.append(ref.control_point_values(points, times, steps * self.dt,
                                                       interpolation=interpolation))
-        rng = np.random.default_rng(seed)
-        turb = rng.standard_normal((batch, steps, 3))
-        noise = rng.standard_normal((batch, steps, self.n_meas))
+        turb, noise = physical_disturbance(np.random.default_rng(seed), (batch, steps), self.dt)
         final, seg = self.advance(self.initial_state(batch, x0_bar), steps=steps, fpa=histories[0],
                                   heading=histories[1], steady_wind=wind, turbulence_noise=turb,
                                   sensor_noise=noise)
@@ -404,7 +436,7 @@ class ClosedLoop:
         """Everything but the EOM, linearised at trim with the reference at trim, as one LTI system.
 
         States ``[actuators (4), controller (7), Dryden (5)]`` (deviations); inputs
-        ``[x_bar (12); d (18)]``; output ``u_bar`` (6). Closing it with ``A_d, B_d`` of the
+        ``[x_bar (12); d (18)]`` (d normalised as in the module docstring); output ``u_bar`` (6). Closing it with ``A_d, B_d`` of the
         linearised EOM gives the linear closed loop (the LFT's nominal part, Fig. 2/3).
         """
         c = self.controller.system
@@ -416,18 +448,18 @@ class ClosedLoop:
         A[:4, 4:4 + nc] = Ba @ c.C
         A[4:4 + nc, 4:4 + nc] = c.A
         A[4 + nc:, 4 + nc:] = self._Aw
-        nm = self.n_meas
+        nm, sigma = self.n_meas, self.measurement_sigmas      # d's noise channels: per unit sigma
         B = np.zeros((n, 12 + 6 + nm))
         B[:4, :12] = Ba @ c.D
-        B[:4, 18:] = Ba @ c.D
+        B[:4, 18:] = Ba @ c.D * sigma
         B[4:4 + nc, :12] = c.B
-        B[4:4 + nc, 18:] = c.B
+        B[4:4 + nc, 18:] = c.B * sigma
         B[4 + nc:, 15:18] = self._Bw
         C = np.hstack([Fa @ Aa, Fa @ Ba @ c.C, Fw @ self._Cw])
         D = np.zeros((6, 12 + 6 + nm))
         D[:, :12] = Fx + Fa @ Ba @ c.D
         D[:, 12:15] = Fw @ self._Wrot
-        D[:, 18:] = Fa @ Ba @ c.D
+        D[:, 18:] = Fa @ Ba @ c.D * sigma
         return StateSpace(A, B, C, D, self.dt)
 
     def linear_closed_loop(self) -> StateSpace:
