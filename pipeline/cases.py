@@ -49,10 +49,16 @@ class CoverageData:
     ----------
     runs : list of arrays (n_i, n + nu)
         ``z_bar = [x_bar; u_bar]`` samples of each run inside the envelope, in time order.
+    steps : list of int arrays (n_i,)
+        Each sample's index in its simulation: samples ``j, j + 1`` of a run are consecutive in
+        time only where their steps differ by one (the samples outside H in between are removed).
     unit : list of arrays (n_i, d)
         The same samples as envelope variables normalised to the unit cube.
     spreads : array (n_runs,)
         Spread V_i of each run.
+    uniform_spread : float
+        ``V_H``: the spread of a run of the full horizon whose samples are uniform over H (the
+        scale of the default L_v, :func:`pipeline.coverage_data.default_min_spread`).
     curve : array or None
         Best spread so far per simulation of the search (None for random runs).
     n_simulations : int
@@ -62,12 +68,33 @@ class CoverageData:
     """
 
     runs: list[np.ndarray]
+    steps: list[np.ndarray]
     unit: list[np.ndarray]
     spreads: np.ndarray
+    uniform_spread: float
     curve: np.ndarray | None
     n_simulations: int
     method: str
     extras: dict = field(default_factory=dict)
+
+    def subset(self, indices: Sequence[int]) -> CoverageData:
+        """The database of the runs ``indices`` only (e.g. the selected ones), in that order."""
+        pick = list(indices)
+        return CoverageData([self.runs[i] for i in pick], [self.steps[i] for i in pick],
+                            [self.unit[i] for i in pick], self.spreads[pick] if pick else self.spreads[:0],
+                            self.uniform_spread, self.curve, self.n_simulations, self.method, dict(self.extras))
+
+
+def uniform_spread(lower: np.ndarray, upper: np.ndarray, horizon: int) -> float:
+    """``V_H``: the expected spread of ``horizon`` samples uniform over the box ``[lower, upper]``.
+
+    ``lower``, ``upper`` are the bounds of the state deviations from the operating point; the
+    spread weighs each deviation by the inverse squared width (the Coverage env's V), and a
+    uniform deviation on ``[a, b]`` has ``E[x^2] = (a^2 + a b + b^2) / 3``.
+    """
+    a, b = np.asarray(lower, float), np.asarray(upper, float)
+    width = np.maximum(b - a, 1e-12)
+    return float(horizon * np.sum((a * a + a * b + b * b) / (3.0 * width ** 2)))
 
 
 def apply_envelope(envelope: Envelope, cfg: EnvelopeConfig) -> Envelope:
@@ -92,6 +119,18 @@ def zero_model(nx: int, nu: int, ny: int) -> PolyLPV:
 def state_space_lft(nominal: np.ndarray, nx: int, nu: int, dt: float) -> LFT:
     """The LTI model ``[x(k+1); y] = nominal [x; u]`` as an LFT without Delta blocks (m = 0)."""
     return LFT(nominal, nx, {}, nu, nominal.shape[0] - nx, dt=dt)
+
+
+def segmentation(cfg: ErrorGainConfig, dt: float, *, horizon_s: float, segment_s: float) -> dict[str, int]:
+    """``n_segments`` and ``segment_steps`` of an error env from the horizon and segment lengths
+    (``cfg``'s, or the case's defaults ``horizon_s`` and ``segment_s``)."""
+    horizon = cfg.horizon_s if cfg.horizon_s is not None else horizon_s
+    segment = cfg.segment_s if cfg.segment_s is not None else segment_s
+    steps = max(1, int(round(segment / dt)))
+    n = int(round(horizon / (steps * dt)))
+    if n < 1:
+        raise ConfigError(f"error_gain.horizon_s ({horizon:g} s) is shorter than one segment ({steps * dt:g} s)")
+    return {"n_segments": n, "segment_steps": steps}
 
 
 def _model_kwargs(model: Model) -> dict[str, Any]:
@@ -123,9 +162,14 @@ class Case(ABC):
     def coverage(self, cfg: CoverageConfig) -> CoverageData:
         """Simulation database for the CFNN: runs with their in-envelope samples and spreads."""
 
+    #: the error pairs this case can build (``error_gain.pairs`` picks among them)
+    pair_kinds: tuple[str, ...] = ("iqc",)
+
     @abstractmethod
-    def error_env(self, model: Model, cfg: ErrorGainConfig) -> ErrorGain:
-        """ErrorGain env of the system against ``model`` (eq. (14))."""
+    def error_env(self, model: Model, cfg: ErrorGainConfig, *, kind: str = "iqc",
+                  scheduling_bounds=None) -> ErrorGain:
+        """ErrorGain env of the system against ``model`` (eq. (14)); ``kind`` picks the pair and
+        ``scheduling_bounds`` (lower, upper) end a run whose model scheduling leaves them."""
 
     def gain_env(self, cfg: ErrorGainConfig) -> ErrorGain:
         """Falsification env of the nonlinear system's own gain ``||y|| / ||d||``."""
@@ -155,6 +199,7 @@ class UASCase(Case):
         self.envelope = apply_envelope(default_envelope(), config.envelope)
         self.default_order = ["u", "v", "w"]
         self.performance_outputs = 12
+        self.pair_kinds = ("iqc", "eom")
 
     @functools.cached_property
     def loop(self):
@@ -171,7 +216,13 @@ class UASCase(Case):
         return {**super().settings(), "airspeed": self.airspeed, "turbulence": self.turbulence}
 
     def coverage(self, cfg: CoverageConfig) -> CoverageData:
-        """Falsification with the Coverage env and ``cfg.agent``; the best runs replayed for samples."""
+        """Falsification of the spread with the Coverage env and ``cfg.agent``; the best runs replayed.
+
+        The agent maximises the spread V over the env's manoeuvre (initial deviation, steady wind,
+        FPA and turn-rate histories, ``lftgym.envs.coverage``); the ``cfg.database`` runs with the
+        largest spreads (all runs if None) are replayed for their in-envelope samples and
+        simulation steps, and with ``cfg.mirror`` their lateral mirror images are flown too.
+        """
         import agents
         from lftgym.envs import Coverage
         from lftgym.envs.uas_pair import uas_absolute, uas_envelope_columns
@@ -179,34 +230,58 @@ class UASCase(Case):
                        dt=self.dt, turbulence=self.turbulence, envelope=self.envelope,
                        initial_fraction=cfg.initial_fraction, noise_seed=cfg.seed)
         result = agents.make(cfg.agent).run(env, cfg.budget, seed=cfg.seed)
-        order = np.argsort(-result.objectives, kind="stable")[:cfg.database]
+        order = np.argsort(-result.objectives, kind="stable")[:cfg.database]       # None: all of them
         params = np.array([result.evaluations[i].params for i in order])
         spreads, infos = env.evaluate(params, return_info=True)
+        if cfg.mirror:
+            mirrored = Coverage(n_segments=cfg.n_segments, segment_steps=cfg.segment_steps,
+                                airspeed=self.airspeed, dt=self.dt, turbulence=self.turbulence,
+                                envelope=self.envelope, initial_fraction=cfg.initial_fraction, mirror=True,
+                                noise_seed=cfg.seed)
+            more, more_infos = mirrored.evaluate(params, return_info=True)
+            spreads, infos = np.r_[spreads, more], infos + more_infos
         cols = uas_envelope_columns(self.envelope)
-        runs, unit = [], []
+        runs, steps, unit = [], [], []
         for info in infos:
-            samples = info.get("samples") or {"x_bar": np.zeros((0, 12)), "u_bar": np.zeros((0, 6))}
+            samples = info.get("samples") or {"x_bar": np.zeros((0, 12)), "u_bar": np.zeros((0, 6)),
+                                              "step": np.zeros(0, int)}
             x_bar, u_bar = samples["x_bar"], samples["u_bar"]
             runs.append(np.concatenate([x_bar, u_bar], axis=1))
+            steps.append(np.asarray(samples["step"], dtype=int))
             unit.append(self.envelope.normalise(uas_absolute(self.loop, x_bar, u_bar, cols)))
-        return CoverageData(runs, unit, np.asarray(spreads, float), result.curve, result.n_simulations
-                            + len(params), f"{cfg.agent} on Coverage-v0",
+        v_h = uniform_spread(*env.deviation_bounds(), env.horizon)
+        return CoverageData(runs, steps, unit, np.asarray(spreads, float), v_h, result.curve,
+                            result.n_simulations + len(infos),
+                            f"{cfg.agent} on Coverage-v0" + (" with lateral mirror images" if cfg.mirror else ""),
                             {"best_spread": result.best_objective})
 
-    def _signals(self, cfg: ErrorGainConfig) -> dict[str, tuple[float, float]]:
-        from lftgym.envs.uas_pair import UAS_BOUNDS
-        names = ["wind_n", "wind_e", "wind_d"] if cfg.signals is None else list(cfg.signals)
-        unknown = [n for n in names if n not in UAS_BOUNDS]
+    def _env(self, pair, cfg: ErrorGainConfig) -> ErrorGain:
+        """The env on ``pair`` searching ``cfg.signals`` (default: every channel of d) in the
+        pair's default boxes (:func:`lftgym.envs.uas_pair.edge_amplitudes`)."""
+        names = list(pair.signal_names)
+        chosen = names if cfg.signals is None else list(cfg.signals)
+        unknown = [n for n in chosen if n not in names]
         if unknown:
-            raise ConfigError(f"error_gain.signals {unknown} are not UAS signals {list(UAS_BOUNDS)}")
-        return {n: UAS_BOUNDS[n] for n in names}
+            raise ConfigError(f"error_gain.signals {unknown} are not channels of the UAS disturbance {names}")
+        return ErrorGain(pair=pair, signals={n: pair.default_bounds[n] for n in chosen}, noise_seed=cfg.seed,
+                         **segmentation(cfg, self.dt, horizon_s=60.0, segment_s=5.0))
 
-    def error_env(self, model: Model, cfg: ErrorGainConfig) -> ErrorGain:
+    def error_env(self, model: Model, cfg: ErrorGainConfig, *, kind: str = "iqc",
+                  scheduling_bounds=None) -> ErrorGain:
+        from lftgym.envs import UASPair
+        kwargs = _model_kwargs(model)
+        if scheduling_bounds is not None and kwargs.get("model") != "linear":
+            kwargs["scheduling_bounds"] = scheduling_bounds
+        pair = UASPair(airspeed=self.airspeed, dt=self.dt, turbulence=self.turbulence,
+                       envelope=self.envelope, kind=kind, **kwargs)
+        return self._env(pair, cfg)
+
+    def gain_env(self, cfg: ErrorGainConfig) -> ErrorGain:
+        """The nonlinear loop's own gain from d to x_bar (``UASPair(kind="gain")``)."""
         from lftgym.envs import UASPair
         pair = UASPair(airspeed=self.airspeed, dt=self.dt, turbulence=self.turbulence,
-                       envelope=self.envelope, **_model_kwargs(model))
-        return ErrorGain(pair=pair, n_segments=cfg.n_segments, segment_steps=cfg.segment_steps,
-                         signals=self._signals(cfg), noise_seed=cfg.seed)
+                       envelope=self.envelope, kind="gain")
+        return self._env(pair, cfg)
 
     def closed_loop(self, lft: LFT) -> LFT:
         """``feedback(EOM LFT, loop.linear_interconnection())``: from d (18) to x_bar (12)."""
@@ -265,9 +340,12 @@ class SmallCase(Case):
         spread = np.where(inside, np.sum((z[..., :sys_.n] / width) ** 2, axis=-1), 0.0).sum(axis=1)
         runs = [z[i][inside[i]] for i in range(n)]
         unit = [env.normalise(points[i][inside[i]]) for i in range(n)]
-        return CoverageData(runs, unit, spread, None, n, "random piecewise-constant inputs")
+        return CoverageData(runs, [np.flatnonzero(inside[i]) for i in range(n)], unit, spread,
+                            uniform_spread(xl, xu, steps), None, n, "random piecewise-constant inputs")
 
-    def error_env(self, model: Model, cfg: ErrorGainConfig) -> ErrorGain:
+    def error_env(self, model: Model, cfg: ErrorGainConfig, *, kind: str = "iqc",
+                  scheduling_bounds=None) -> ErrorGain:
+        """The SmallSystemPair (open loop: one pair, whatever ``kind``; no scheduling bounds)."""
         pair = SmallSystemPair(self.small, dt=self.dt, **_model_kwargs(model))
         signals = None
         if cfg.signals is not None:
@@ -275,8 +353,8 @@ class SmallCase(Case):
             if unknown:
                 raise ConfigError(f"error_gain.signals {unknown} are not inputs {list(pair.default_bounds)}")
             signals = {s: pair.default_bounds[s] for s in cfg.signals}
-        return ErrorGain(pair=pair, n_segments=cfg.n_segments, segment_steps=cfg.segment_steps,
-                         signals=signals, noise_seed=cfg.seed)
+        return ErrorGain(pair=pair, signals=signals, noise_seed=cfg.seed,
+                         **segmentation(cfg, self.dt, horizon_s=6 * 50 * self.dt, segment_s=50 * self.dt))
 
     def closed_loop(self, lft: LFT) -> LFT:
         """Open loop: the model's LFT itself, from u (= d) to y."""

@@ -78,18 +78,37 @@ class CoverageConfig:
 
     agent: str = "cmaes"
     """Agent driving the Coverage env (UAS); small systems use random input trajectories."""
-    budget: int = 96
+    budget: int = 192
     """Simulations of the search (UAS) or random runs (small systems)."""
-    database: int = 48
-    """Runs of the search (the largest spreads) replayed and kept in the simulation database."""
-    n_segments: int = 6
-    segment_steps: int = 50
-    L_v: float = 0.0
-    """Spread threshold: runs with V_i < L_v are rejected."""
+    database: int | None = None
+    """Runs of the search (the largest spreads) replayed and kept in the simulation database;
+    None: every run of the search (the L_v rule then does the rejecting, as in Section VI-2)."""
+    n_segments: int = 10
+    segment_steps: int = 100
+    """Segments of a run and samples per segment (UAS: 10 x 100 x 0.02 s = 20 s, long enough to
+    turn through H's heading range at the searched turn rate, ``lftgym.envs.coverage``)."""
+    L_v: float | None = None
+    """Spread threshold: runs with V_i < L_v are rejected. None: ``L_v_fraction^2 * V_H``, with
+    V_H the spread of a full-length run uniform over H
+    (:func:`pipeline.coverage_data.default_min_spread`)."""
+    L_v_fraction: float = 0.25
+    """Size of the central box of H (a fraction of H about the operating point) that defines the
+    default L_v: runs no more spread than a uniform filling of that box are rejected."""
+    selection: str = "discrepancy"
+    """Order in which runs are added: "discrepancy" (the lowest MD each step) or "grid" (the
+    paper's uniform gridding: most empty grid cells filled); either stops when the MD discrepancy
+    stops improving. The discrepancy order minimises the very metric the stopping rule watches;
+    on the default UAS database it stopped at MD 1.30 (6 runs) where the grid order stopped at
+    1.72 (4 runs)."""
     bins: int = 3
-    """Cells per variable of the grid whose occupied cells are reported."""
+    """Cells per variable of the uniform grid (ordering and reported occupancy)."""
     patience: int = 5
     """Runs added without a lower MD discrepancy before the selection stops (cut back to the best)."""
+    md_samples: int = 4000
+    """Most samples entering the MD discrepancy (beyond it, every stride-th sample of each run)."""
+    mirror: bool = True
+    """UAS: also replay the lateral mirror image of each database run (``Coverage(mirror=True)``),
+    so that the database spreads to both sides whichever side the search turned to."""
     selection_variables: list[str] | None = None
     """Envelope variables the selection and the MD discrepancy look at; None: the LPV model's
     scheduling parameters rho (what the CFNN reduces), or every variable if none is one."""
@@ -135,10 +154,19 @@ class ErrorGainConfig:
     agent: str = "cmaes"
     budget: int = 256
     monte_carlo: bool = True
-    n_segments: int = 6
-    segment_steps: int = 50
+    horizon_s: float | None = None
+    """Horizon of one run (s); None: 60 s for the UAS (more than five times the linear loop's
+    slowest time constant, 10 s, with its 45 s worst-case period inside), 6 segments for the
+    small systems."""
+    segment_s: float | None = None
+    """Length of one segment (s): one control point per searched signal and segment, joined
+    linearly (UAS) or held (small systems); None: 5 s (UAS), 50 samples (small systems)."""
     signals: list[str] | None = None
-    """Searched signals; None: the steady wind (UAS; the maneuver is not part of d) or the inputs."""
+    """Searched channels of d; None: all of them (UAS: wind, turbulence and sensor noise, 18
+    channels, normalised as in :mod:`lftgym.systems.uas.closed_loop`; small systems: the inputs)."""
+    pairs: list[str] = field(default_factory=lambda: ["iqc", "eom"])
+    """UAS error pairs: "iqc" (the model loop the IQC analysis sees; its bound is the IQC's
+    Delta_E) and "eom" (only the EOM differs; finding (ii) is judged on it). Both by default."""
     seed: int = 0
     sandwich_budget: int = 256
     """Budget of the falsification of the nonlinear closed loop's gain ||x_bar|| / ||d||."""
@@ -156,6 +184,9 @@ class IQCConfig:
     """Wall-clock limit of one analysis (s; it runs in a child process): past it the stage records
     status "timeout" and no gamma. None: no limit. The longest UAS analysis (m = 6 with Delta_E)
     took 328 s on the shared 2-core machine."""
+    retry_timeouts: bool = True
+    """Analyse again, on the next run, a stage whose stored outcome is a timeout; False: report the
+    stored timeout (unless ``timeout_s`` was raised since). Not part of any stage's key."""
     workers: int = 2
     """Analyses run at once, each in its own single-threaded child process (one per core)."""
     ms: list[int] | None = None
@@ -211,28 +242,151 @@ class StudyConfig:
     report: ReportConfig = field(default_factory=ReportConfig)
 
 
-#: Overrides of ``--quick``: fewer samples, budgets and epochs, shorter runs.
+#: Overrides of ``--quick``: fewer samples, budgets and epochs, shorter runs. Quick is for trying
+#: the whole chain (every stage, the report, the plots) in about a minute; its numbers are too
+#: coarse to judge the paper's findings by.
 QUICK: dict[str, Any] = {
     "pnlss": {"samples": 600},
     "coverage": {"budget": 24, "database": 16, "n_segments": 4, "segment_steps": 25},
     "cfnn": {"ms": [2, 1], "epochs": 3, "patience": 2, "max_seconds": 10.0},
-    "error_gain": {"budget": 32, "n_segments": 4, "segment_steps": 25, "sandwich_budget": 32},
+    "error_gain": {"budget": 32, "horizon_s": 20.0, "sandwich_budget": 32},
     "iqc": {"ms": [0], "basis_length": 1, "grid": 12, "max_rounds": 3, "timeout_s": 45.0},
+}
+
+#: What ``--quick`` changes on top of :data:`QUICK` for a system: the small systems have l = 1
+#: (nothing to reduce) and analyses of a fraction of a second, so every m is analysed.
+QUICK_SYSTEM: dict[str, dict[str, Any]] = {
+    "pendulum": {"cfnn": {"ms": None}, "iqc": {"ms": None}},
+    "duffing": {"cfnn": {"ms": None}, "iqc": {"ms": None}},
 }
 
 
 def load_config(path: str | Path | None = None, *, quick: bool = False,
                 overrides: dict[str, Any] | None = None) -> StudyConfig:
-    """The defaults, then :data:`QUICK` (with ``quick``), then the TOML file, then ``overrides``."""
-    config = settings.merge(StudyConfig(), QUICK) if quick else StudyConfig()
+    """The defaults, then :data:`QUICK` (with ``quick``), then the TOML file, then ``overrides``.
+
+    With ``quick``, :data:`QUICK_SYSTEM` of the system named by the file or the overrides is
+    applied after :data:`QUICK`. The result is checked by :func:`validate`.
+    """
+    data: dict[str, Any] = {}
     if path is not None:
         data = settings.read_toml(path)
         settings.from_mapping(StudyConfig, data)  # validates the file: errors name the key
-        config = settings.merge(config, data)
-    config = settings.merge(config, overrides or {})
-    if config.system.name not in SYSTEMS:
-        raise ConfigError(f"system.name must be one of {SYSTEMS}, got {config.system.name!r}")
-    if config.iqc.workers < 1:
-        raise ConfigError(f"iqc.workers must be at least 1, got {config.iqc.workers}")
+    config = StudyConfig()
+    if quick:
+        name = settings.merge(settings.merge(config, data), overrides or {}).system.name
+        config = settings.merge(settings.merge(config, QUICK), QUICK_SYSTEM.get(name, {}))
+    config = settings.merge(settings.merge(config, data), overrides or {})
+    validate(config)
     return config
+
+
+def _at_least(config: StudyConfig, low: float, *keys: str) -> None:
+    for key in keys:
+        section, name = key.split(".")
+        value = getattr(getattr(config, section), name)
+        if value is not None and value < low:
+            raise ConfigError(f"{key} must be at least {low:g}, got {value!r}")
+
+
+def _within(config: StudyConfig, key: str, low: float, high: float, *, open_low: bool = False,
+            open_high: bool = False) -> None:
+    section, name = key.split(".")
+    value = getattr(getattr(config, section), name)
+    if value is None:
+        return
+    if (value <= low if open_low else value < low) or (value >= high if open_high else value > high):
+        raise ConfigError(f"{key} must lie in {'(' if open_low else '['}{low:g}, {high:g}"
+                          f"{')' if open_high else ']'}, got {value!r}")
+
+
+def _one_of(config: StudyConfig, key: str, allowed: tuple[str, ...]) -> None:
+    section, name = key.split(".")
+    value = getattr(getattr(config, section), name)
+    if value not in allowed:
+        raise ConfigError(f"{key} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+
+
+def validate(config: StudyConfig) -> None:
+    """Check the settings that can be checked without computing anything.
+
+    Names, budgets, sizes and fractions: a setting out of its range raises here, before the first
+    stage, instead of in the stage that uses it. What needs the system (the number l of LPV
+    parameters bounds ``cfnn.ms`` and ``iqc.ms``) is checked by ``python -m pipeline`` once the
+    system is built, still before the first stage.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first setting out of its range.
+    """
+    from agents import NAMES
+    _one_of(config, "system.name", SYSTEMS)
+    _one_of(config, "system.turbulence", ("light", "moderate", "none"))
+    _one_of(config, "coverage.agent", NAMES)
+    _one_of(config, "error_gain.agent", NAMES)
+    _one_of(config, "iqc.method", ("frequency", "kyp"))
+    _within(config, "system.airspeed", 0.0, math.inf, open_low=True, open_high=True)
+    _within(config, "system.dt", 0.0, math.inf, open_low=True, open_high=True)
+    _at_least(config, 2, "pnlss.samples")
+    _at_least(config, 1, "coverage.budget", "coverage.database", "coverage.n_segments",
+              "coverage.segment_steps", "coverage.bins", "coverage.patience", "cfnn.epochs",
+              "cfnn.batch_size", "error_gain.budget", "error_gain.sandwich_budget", "iqc.workers",
+              "iqc.basis_length")
+    _at_least(config, 2, "pnlss.degree", "iqc.grid")
+    _at_least(config, 0, "cfnn.patience", "coverage.L_v", "iqc.max_rounds", "iqc.margin", "choice.max_ratio")
+    _one_of(config, "coverage.selection", ("discrepancy", "grid"))
+    _at_least(config, 1, "coverage.md_samples")
+    _at_least(config, 0, "coverage.L_v_fraction")
+    _within(config, "coverage.initial_fraction", 0.0, 1.0)
+    _within(config, "cfnn.val_fraction", 0.0, 1.0, open_low=True, open_high=True)
+    _within(config, "cfnn.lr", 0.0, math.inf, open_low=True, open_high=True)
+    _within(config, "cfnn.max_seconds", 0.0, math.inf, open_low=True)
+    _within(config, "iqc.timeout_s", 0.0, math.inf, open_low=True)
+    _within(config, "error_gain.horizon_s", 0.0, math.inf, open_low=True, open_high=True)
+    _within(config, "error_gain.segment_s", 0.0, math.inf, open_low=True, open_high=True)
+    eg = config.error_gain
+    if eg.horizon_s is not None and eg.segment_s is not None and eg.horizon_s < eg.segment_s:
+        raise ConfigError(f"error_gain.horizon_s ({eg.horizon_s:g} s) is shorter than one segment "
+                          f"(error_gain.segment_s = {eg.segment_s:g} s); lengthen the horizon or shorten "
+                          "the segments")
+    bad = [p for p in eg.pairs if p not in ("iqc", "eom")]
+    if bad or not eg.pairs:
+        raise ConfigError(f"error_gain.pairs must name one or both of 'iqc', 'eom', got {eg.pairs!r}")
+    _within(config, "iqc.eps", 0.0, math.inf, open_low=True, open_high=True)
+    _within(config, "iqc.pole", -1.0, 1.0, open_low=True, open_high=True)
+    for key, values, low in (("cfnn.ms", config.cfnn.ms, 1), ("iqc.ms", config.iqc.ms, 0),
+                             ("choice.extra", config.choice.extra, 1)):
+        bad = [m for m in values or () if m < low]
+        if bad:
+            raise ConfigError(f"{key} {bad}: every m must be at least {low} (m is a number of scheduling "
+                              "parameters; m = 0 is the linearised model)")
+
+
+def check_sizes(config: StudyConfig, l_max: int, nonlinear: tuple[str, ...]) -> None:
+    """Check ``cfnn.ms``, ``iqc.ms`` and ``choice.extra`` against an upper bound of l.
+
+    Parameters
+    ----------
+    config : StudyConfig
+    l_max : int
+        An upper bound of l, the number of LPV scheduling parameters: the number of variables that
+        enter f or h nonlinearly (each parameter is one of them).
+    nonlinear : tuple of str
+        Those variables, for the message.
+
+    Raises
+    ------
+    ConfigError
+        If a reduced size is not below ``l_max`` or an analysed m is above it.
+    """
+    why = (f"the system's f and h depend nonlinearly on {l_max} variable(s) ({', '.join(nonlinear)}), "
+           f"so the LPV model has l <= {l_max} parameters")
+    for key, values in (("cfnn.ms", config.cfnn.ms), ("choice.extra", config.choice.extra)):
+        bad = [m for m in values or () if m >= l_max]
+        if bad:
+            raise ConfigError(f"{key} {bad}: a reduced size m must be below l; {why}")
+    bad = [m for m in config.iqc.ms or () if m > l_max]
+    if bad:
+        raise ConfigError(f"iqc.ms {bad}: no such model can be chosen (m = 0, a reduced size, or l); {why}")
 

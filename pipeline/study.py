@@ -29,10 +29,10 @@ import numpy as np
 from lftgym.errors import ConfigError, LftgymError
 from lftgym.linearize import linearize
 from lftgym.systems.small import SmallSystem
-from pipeline.cache import StageCache
+from pipeline.cache import Artefact, CacheWriteError, StageCache
 from pipeline.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.config import StudyConfig
-from pipeline.coverage_data import select_runs
+from pipeline.coverage_data import default_min_spread, select_runs
 from pipeline.report import _beta
 
 log = logging.getLogger("lftgym.pipeline")
@@ -80,24 +80,34 @@ class Study:
     # ------------------------------------------------------------------ plumbing
     def _stage(self, name: str, settings: Any, compute: Callable[[], Any],
                inputs: dict[str, str] | None = None) -> tuple[Any, str]:
-        def timed():
-            start = time.perf_counter()
-            log.info("stage %s: started", name)
-            value = compute()
-            seconds = time.perf_counter() - start
-            log.info("stage %s: done in %.1f s", name, seconds)
-            return {"value": value, "seconds": seconds}
+        """A stage's result (from the cache, or computed and stored) and its ref for the dependants.
 
+        ``inputs`` maps names to the refs of the artefacts ``compute`` reads. A stage whose
+        settings set a wall-clock budget (``max_seconds``: the CFNN's training) and that ran at
+        least that long is recorded as ``time_limited``: its result may differ on another run.
+        A write failure raises :class:`~pipeline.cache.CacheWriteError` (what is kept, how to resume).
+        """
+        def started():
+            log.info("stage %s: started", name)
+            return compute()
+
+        limit = settings.get("max_seconds") if isinstance(settings, dict) else None
         try:
-            art, key, hit = self.cache.run(name, settings, timed, inputs)
+            art = self.cache.run(name, settings, started, inputs, time_limit=limit)
+        except CacheWriteError:
+            raise
         except LftgymError as exc:
             raise StageError(f"stage {name} failed: {exc}") from exc
         except Exception as exc:  # noqa: BLE001 - name the stage and the piece that failed
             where = _origin(exc)
             raise StageError(f"stage {name} failed in {where}: {type(exc).__name__}: {exc}; the stages "
                              f"before it are stored, rerun to resume once it is fixed") from exc
-        self.stages[name] = {"key": key, "from_cache": hit, "seconds": art["seconds"]}
-        return art["value"], key
+        if not art.from_cache:
+            log.info("stage %s: done in %.1f s%s", name, art.seconds,
+                     f"; it reached max_seconds = {limit} s: its result may differ on another run"
+                     if art.time_limited else "")
+        self.stages[name] = art.entry()
+        return art.value, art.ref
 
     # ------------------------------------------------------------------ stages
     def run(self) -> dict[str, Any]:
@@ -147,7 +157,8 @@ class Study:
         res["lft"] = {"block_sizes": lfts["full"].block_sizes, "delta_size": lfts["full"].size}
         l = lpv.n_params
 
-        selection_keys = ("L_v", "bins", "patience", "selection_variables")
+        selection_keys = ("L_v", "L_v_fraction", "selection", "bins", "patience", "md_samples",
+                          "selection_variables")
         search = {k: v for k, v in asdict(cfg.coverage).items() if k not in selection_keys}
         cov, k_cov = self._stage("coverage", {**case_key, **search}, lambda: case.coverage(cfg.coverage))
         names = case.envelope.names
@@ -158,12 +169,19 @@ class Study:
         if unknown:
             raise ConfigError(f"coverage.selection_variables {unknown} are not envelope variables {list(names)}")
         columns = [names.index(v) for v in variables]
-        sel_settings = {"L_v": cfg.coverage.L_v, "bins": cfg.coverage.bins, "patience": cfg.coverage.patience,
-                        "variables": list(variables), "order": "discrepancy"}
+        sel_settings = {**{k: getattr(cfg.coverage, k) for k in selection_keys[:-1]}, "variables": list(variables)}
         sel, k_sel = self._stage("selection", sel_settings, lambda: self._select(cov, columns),
                                  {"coverage": k_cov, "lpv": k_lpv})
-        runs = [cov.runs[i] for i in sel.indices]
-        res["coverage"] = {**self._coverage_summary(cov, sel, runs, names), "selection_variables": list(variables)}
+        runs = cov.subset(sel.indices)
+        res["coverage"] = {**self._coverage_summary(cov, sel, names, variables, case),
+                           "selection_variables": list(variables)}
+        log.info("coverage: %d of %d runs selected (%d samples, %d rejected with V < L_v = %.4g); "
+                 "range fractions %s", len(sel.indices), len(cov.runs), res["coverage"]["n_samples"],
+                 len(sel.rejected), sel.min_spread,
+                 ", ".join(f"{v} {f:.2f}" for v, f in res["coverage"]["range_fraction"].items()))
+        for v, check in res["coverage"]["rate_check"].items():
+            log.info("rate check %s: max |increment| per step %.4g, kinematic %s", v, check["rate"],
+                     ", ".join(f"{k} {x:.4g}" for k, x in check.items() if k != "rate"))
 
         # CFNN reductions m = l-1 .. 1 (or the configured ones), PCA beside.
         ms = list(range(l - 1, 0, -1)) if cfg.cfnn.ms is None else sorted(set(cfg.cfnn.ms), reverse=True)
@@ -194,8 +212,8 @@ class Study:
         sandwich_settings = {**case_key, **{k: v for k, v in eg.items() if k not in ("budget", "monte_carlo")}}
         errors = {}
         for m in chosen:
-            errors[m], _ = self._stage(f"error-m{m}", eg_settings,
-                                       lambda m=m: self._error_gain(case, models[m]["env_model"]),
+            errors[m], _ = self._stage(f"error-m{m}", {**eg_settings, "bounds": models[m]["bounds"]},
+                                       lambda m=m: self._error_gain(case, models[m]),
                                        {"model": models[m]["key"]})
         res["error_gain"] = errors
         sandwich, _ = self._stage("sandwich", sandwich_settings, lambda: self._sandwich(case))
@@ -240,36 +258,67 @@ class Study:
 
     def _select(self, cov: CoverageData, columns: list[int]):
         c = self.config.coverage
-        return select_runs([u[:, columns] for u in cov.unit], cov.spreads, min_spread=c.L_v, bins=c.bins,
-                           patience=c.patience)
+        min_spread = default_min_spread(cov.uniform_spread, c.L_v_fraction) if c.L_v is None else c.L_v
+        return select_runs([u[:, columns] for u in cov.unit], cov.spreads, min_spread=min_spread,
+                           method=c.selection, bins=c.bins, patience=c.patience, md_samples=c.md_samples)
 
     @staticmethod
-    def _coverage_summary(cov: CoverageData, sel, runs, names) -> dict:
-        unit = np.concatenate([cov.unit[i] for i in sel.indices]) if sel.indices else np.zeros((0, 1))
+    def _coverage_summary(cov: CoverageData, sel, names, variables, case: Case) -> dict:
+        """The ``coverage`` entry of the results: database, selection, spans and the rate check.
+
+        ``range_fraction``: per selection variable, the share of the envelope's range that the
+        selected samples span (``max - min`` of the normalised samples). ``rate_check`` (systems
+        with states ``p`` and ``phi``, the UAS): the largest increment of ``phi`` per sample over
+        consecutive samples of the selected runs beside its kinematic counterparts, ``max |p| dt``
+        and ``max |phi_dot| dt`` with ``phi_dot = p + (q sin phi + r cos phi) tan theta``.
+        """
+        unit = np.concatenate([cov.unit[i] for i in sel.indices]) if sel.indices else np.zeros((0, len(names)))
+        span = np.ptp(unit, axis=0) if len(unit) else np.zeros(len(names))
+        selected = cov.subset(sel.indices)
+        states = list(case.system.state_names)
+        rate_check = {}
+        if {"p", "q", "r", "phi", "theta"} <= set(states) and selected.runs:
+            z = np.concatenate(selected.runs)
+            ip, iq, ir, iphi, ith = (states.index(v) for v in ("p", "q", "r", "phi", "theta"))
+            x = z + np.concatenate([case.x0, case.u0])
+            euler = x[:, ip] + (x[:, iq] * np.sin(x[:, iphi]) + x[:, ir] * np.cos(x[:, iphi])) * np.tan(x[:, ith])
+            rate_check["phi"] = {"rate": float(_increment_bound(selected.runs, selected.steps,
+                                                                lambda v: v[:, [iphi]])[0]),
+                                 "p_max_dt": float(np.abs(x[:, ip]).max() * case.dt),
+                                 "phi_dot_max_dt": float(np.abs(euler).max() * case.dt)}
         return {"method": cov.method, "n_runs": len(cov.runs), "n_simulations": cov.n_simulations,
-                "rejected": len(sel.rejected), "selected": list(sel.indices), "n_samples": int(sum(len(r) for r in runs)),
-                "discrepancy": list(sel.discrepancy), "occupied_cells": sel.occupied_cells,
+                "rejected": len(sel.rejected), "L_v": sel.min_spread, "uniform_spread": cov.uniform_spread,
+                "selection": sel.method, "selected": list(sel.indices), "n_runs_selected": len(sel.indices),
+                "n_samples": int(sum(len(r) for r in selected.runs)),
+                "range_fraction": {v: float(span[names.index(v)]) for v in variables},
+                "rate_check": rate_check, "discrepancy": list(sel.discrepancy), "md_stride": sel.stride,
+                "occupied_cells": sel.occupied_cells,
                 "spreads": cov.spreads.tolist(), "curve": None if cov.curve is None else cov.curve.tolist(),
                 "unit_samples": unit, "variables": list(names), **cov.extras}
 
-    def _cfnn(self, lpv, W1, runs, m: int) -> dict:
+    def _cfnn(self, lpv, W1, runs: CoverageData, m: int) -> dict:
+        """CFNN (trim-exact, early stopping on held-out runs) and PCA reductions to m parameters."""
         import torch
         from pipeline.cfnn import CFNN, PCAReduction
         from pipeline.lft import realize
         c = self.config.cfnn
         torch.set_num_threads(1)
-        data = np.concatenate(runs, axis=0)
+        data = np.concatenate(runs.runs, axis=0)
+        groups = np.repeat(np.arange(len(runs.runs)), [len(r) for r in runs.runs])
         net = CFNN(m=m, max_epochs=c.epochs, patience=c.patience, lr=c.lr, sigma_bar=c.sigma_bar,
                    batch_size=min(c.batch_size, max(1, int(data.shape[0] * (1 - c.val_fraction)) - 1)),
-                   val_fraction=c.val_fraction, max_seconds=c.max_seconds, seed=c.seed).fit(lpv, W1, data)
-        pca = PCAReduction(m=m, val_fraction=c.val_fraction, seed=c.seed).fit(lpv, W1, data)
+                   val_fraction=c.val_fraction, max_seconds=c.max_seconds, seed=c.seed
+                   ).fit(lpv, W1, data, groups=groups)
+        log.info("cfnn m=%d: stopped %s after %d epochs (best %d), validation on held-out %s", m,
+                 net.stopped_, len(net.history_) - 1, net.best_epoch_, net.split_)
+        pca = PCAReduction(m=m, val_fraction=c.val_fraction, seed=c.seed).fit(lpv, W1, data, groups=groups)
         red = net.reduce(realize=False)
         lft = realize(red.lpv, dt=self.case.dt)
         pca_lft = realize(pca.reduce().lpv)
         return {"m": m, "train_loss": net.train_loss_, "val_loss": net.val_loss_,
                 "pca_train_loss": pca.train_loss_, "pca_val_loss": pca.val_loss_, "delta_size": lft.size,
                 "pca_delta_size": pca_lft.size, "epochs": len(net.history_) - 1, "best_epoch": net.best_epoch_,
-                "seconds": net.seconds_, "history": net.history_,
+                "stopped": net.stopped_, "validation": net.split_, "seconds": net.seconds_, "history": net.history_,
                 "reduced": {"lpv": red.lpv, "encoder": red.encoder, "lft": lft}}
 
     def _choose(self, full_size: int, reduced: dict, l: int) -> list[int]:
@@ -286,46 +335,70 @@ class Study:
         """LFT, error-env model and SLTV data bounds of the model with m parameters."""
         if m == 0:
             return {"lft": lfts["linear"], "env_model": "linear", "bounds": {},
-                    "key": self.stages["lft"]["key"] + "-m0"}
+                    "key": self.stages["lft"]["ref"] + "-m0"}
         if m == l:
             lft = lfts["full"]
             of_z = lambda z: z @ W1.T  # noqa: E731  (rho = W1 z_bar, eq. (10))
             env_model = (lpv, _scheduling(of_z))
-            key = self.stages["lft"]["key"] + f"-m{m}-" + self.stages["selection"]["key"]
+            key = self.stages["lft"]["ref"] + f"-m{m}-" + self.stages["selection"]["ref"]
         else:
             r = reduced[m]["reduced"]
             lft, enc = r["lft"], r["encoder"]
             of_z = enc
             env_model = (r["lpv"], _scheduling(enc))
-            key = self.stages[f"cfnn-m{m}"]["key"]
+            key = self.stages[f"cfnn-m{m}"]["ref"]
         bounds = _trajectory_bounds(runs, of_z, lft.block_names, self.config.iqc.margin)
         return {"lft": lft, "env_model": env_model, "bounds": bounds, "key": key}
 
     def _run_agent(self, env, name: str, budget: int, seed: int) -> dict:
+        """One falsification run: best (over valid prefixes), curve, and the runs cut short by reason."""
         import agents
         start = time.perf_counter()
         result = agents.make(name).run(env, budget, seed=seed)
+        reasons = [e.info.get("invalid") for e in result.evaluations]
+        invalid = {r: sum(x == r for x in reasons) for r in ("left_envelope", "scheduling", "diverged")}
         return {"best": result.best_objective, "curve": result.curve.tolist(), "n_simulations": result.n_simulations,
-                "seconds": time.perf_counter() - start, "best_params": result.best_params.tolist()}
+                "seconds": time.perf_counter() - start, "best_params": result.best_params.tolist(),
+                "invalid": {"total": sum(invalid.values()), **invalid}}
 
-    def _error_gain(self, case: Case, env_model) -> dict:
+    def _error_gain(self, case: Case, model: dict) -> dict:
+        """The Delta_E bound of each error pair (``error_gain.pairs``): agent and Monte Carlo.
+
+        A run whose model scheduling leaves the SLTV bounds given to the IQC (``model["bounds"]``)
+        counts only up to there, as one that leaves the envelope. A case with one pair (the small
+        systems: no other subsystems) reports it under every kind asked for.
+        """
         c = self.config.error_gain
-        env = case.error_env(env_model, c)
-        out = {"agent": c.agent, "budget": c.budget}
-        agent = self._run_agent(env, c.agent, c.budget, c.seed)
-        out.update(agent_bound=agent["best"], agent_curve=agent["curve"], agent_seconds=agent["seconds"],
-                   agent_simulations=agent["n_simulations"])
-        if c.monte_carlo:
-            mc = self._run_agent(env, "monte-carlo", c.budget, c.seed)
-            out.update(mc_bound=mc["best"], mc_curve=mc["curve"], mc_seconds=mc["seconds"],
-                       mc_simulations=mc["n_simulations"])
+        bounds = model["bounds"]
+        limits = (np.array([b["range"][0] for b in bounds.values()]),
+                  np.array([b["range"][1] for b in bounds.values()])) if bounds else None
+        out: dict[str, dict] = {}
+        for kind in c.pairs:
+            if kind not in case.pair_kinds:
+                out[kind] = {**out[case.pair_kinds[0]], "same_as": case.pair_kinds[0]}
+                continue
+            env = case.error_env(model["env_model"], c, kind=kind, scheduling_bounds=limits)
+            entry = {"agent": c.agent, "budget": c.budget, "horizon_s": env.horizon * case.dt}
+            for prefix, name in (("agent", c.agent), ("mc", "monte-carlo" if c.monte_carlo else None)):
+                if name is None:
+                    continue
+                run = self._run_agent(env, name, c.budget, c.seed)
+                entry.update({f"{prefix}_bound": run["best"], f"{prefix}_curve": run["curve"],
+                              f"{prefix}_seconds": run["seconds"], f"{prefix}_simulations": run["n_simulations"],
+                              f"{prefix}_invalid": run["invalid"]})
+                log.info("error pair %s, %s: bound %.4g (%d of %d runs cut short at the edge of H or of the "
+                         "scheduling bounds)", kind, name, run["best"], run["invalid"]["total"], run["n_simulations"])
+            out[kind] = entry
         return out
 
     def _sandwich(self, case: Case) -> dict:
+        """The falsified lower bound of the nonlinear loop's own gain from d to its output."""
         c = self.config.error_gain
-        res = self._run_agent(case.gain_env(c), c.agent, c.sandwich_budget, c.seed)
+        env = case.gain_env(c)
+        res = self._run_agent(env, c.agent, c.sandwich_budget, c.seed)
         return {"gain": res["best"], "curve": res["curve"], "seconds": res["seconds"], "agent": c.agent,
-                "n_simulations": res["n_simulations"]}
+                "n_simulations": res["n_simulations"], "invalid": res["invalid"],
+                "horizon_s": env.horizon * case.dt}
 
     def _iqc_stages(self, case: Case, models: dict, analysed: list[int], errors: dict, settings: dict) -> dict:
         """The ``iqc-m<m>-<label>`` stages, up to ``iqc.workers`` analyses at once in child processes.
@@ -333,12 +406,28 @@ class Study:
         The largest Delta starts first (the longest analyses). Cached stages are read; an analysis
         with Delta_E starts once the one without it has ended, and is recorded as infeasible without
         running when that one was (on theta_E = 0 the LMI with Delta_E bounds the one without from
-        above). A failed analysis is reported, not stored.
+        above). A failed analysis is reported (its entry, the log), not stored: the next run tries it
+        again. A timeout is stored with status "timeout", marked ``time_limited``, and analysed again
+        by the next run unless ``iqc.retry_timeouts`` is false and its limit was not raised since.
+        Neither ``iqc.timeout_s`` nor ``iqc.retry_timeouts`` is part of the key: a finished analysis
+        does not depend on them.
         """
         c = self.config.iqc
+        settings = {k: v for k, v in settings.items() if k not in ("timeout_s", "retry_timeouts")}
+
+        def retry(art: Artefact) -> str | None:
+            value = art.value
+            if value["status"] != "timeout":
+                return None
+            if c.retry_timeouts:
+                return f"it timed out after {art.seconds:.1f} s (iqc.retry_timeouts is true)"
+            if c.timeout_s is None or c.timeout_s > value["time_limit"]:
+                return f"it timed out under iqc.timeout_s = {value['time_limit']} s, now {c.timeout_s}"
+            return None
+
         jobs = [(m, label) for m in analysed for label in ("nominal", "error")]
         done: dict = {}
-        looked_up: dict = {}                           # job -> (key, from_cache, artefact), once each
+        looked_up: dict = {}                           # job -> (key, artefact or None), once each
         pending, running = sorted(jobs, key=lambda job: -models[job[0]]["lft"].size), {}
         try:
             while pending or running:
@@ -359,11 +448,11 @@ class Study:
                     if job not in looked_up:
                         looked_up[job] = self.cache.lookup(
                             name, {**settings, "beta": beta if label == "error" else None},
-                            {"model": models[m]["key"]})
-                    key, hit, art = looked_up[job]
-                    if hit:
-                        done[job] = art["value"]
-                        self.stages[name] = {"key": key, "from_cache": True, "seconds": art["seconds"]}
+                            {"model": models[m]["key"]}, retry=retry)
+                    key, art = looked_up[job]
+                    if art is not None:
+                        done[job] = art.value
+                        self.stages[name] = art.entry()
                         pending.remove(job)
                     elif len(running) < c.workers:
                         log.info("stage %s: started", name)
@@ -387,7 +476,14 @@ class Study:
 
     def _iqc_outcome(self, name: str, key: str, beta: float | None, out, seconds: float) -> dict:
         """The entry of an analysis that ended (``out`` from :meth:`_Child.poll`) or ran out of time
-        (``out`` None); stored unless it failed."""
+        (``out`` None); stored unless it failed (a timeout marked ``time_limited``).
+
+        Raises
+        ------
+        StageError
+            The result could not be stored: the message says what is kept, how to resume, and
+            gives the result that was not stored.
+        """
         c = self.config.iqc
         if out is not None and out[0] == "error":
             message = f"stage {name} failed: the IQC analysis failed: {out[1]}"
@@ -397,12 +493,17 @@ class Study:
         if out is None:
             log.warning("IQC analysis stopped after the time limit iqc.timeout_s = %s s", c.timeout_s)
             value = {"gamma": None, "verified": False, "status": "timeout", "lmi_dim": None,
-                     "message": f"no result within iqc.timeout_s = {c.timeout_s} s", "seconds": seconds, "beta": beta}
+                     "message": f"no result within iqc.timeout_s = {c.timeout_s} s", "seconds": seconds, "beta": beta,
+                     "time_limit": c.timeout_s}
         else:
             value = out[1]
-        self.cache.save(name, key, {"value": value, "seconds": seconds})
+        try:
+            art = self.cache.save(name, key, value, seconds=seconds, time_limited=out is None)
+        except CacheWriteError as exc:
+            raise StageError(f"{exc}; the result of {name}, not stored: status {value['status']}, gamma = "
+                             f"{value['gamma']}, verified = {value['verified']}") from exc
         log.info("stage %s: done in %.1f s", name, seconds)
-        self.stages[name] = {"key": key, "from_cache": False, "seconds": seconds}
+        self.stages[name] = art.entry()
         return value
 
     def _iqc(self, case: Case, model: dict, beta: float | None) -> dict:
@@ -482,23 +583,61 @@ def _scheduling(of_z: Callable[[np.ndarray], np.ndarray]):
     return lambda x, u: of_z(np.concatenate([x, u], axis=-1))
 
 
+def _increment_bound(runs, steps, of_z) -> np.ndarray:
+    """``max |v(k+1) - v(k)|`` of ``v = of_z(z_bar)`` over samples consecutive in the simulation.
+
+    A pair of stored samples counts only where their simulation steps differ by one, so no
+    increment spans samples removed outside H (or a diverged stretch).
+
+    Parameters
+    ----------
+    runs : list of arrays (n_i, n + nu)
+        ``z_bar`` samples of each run, in time order.
+    steps : list of int arrays (n_i,)
+        Each sample's simulation step (:attr:`pipeline.cases.CoverageData.steps`).
+    of_z : callable
+        ``z_bar (N, n + nu) -> values (N, k)``.
+    """
+    rate = None
+    for z, k in zip(runs, steps):
+        if len(z) < 2:
+            continue
+        consecutive = np.diff(np.asarray(k)) == 1
+        if not consecutive.any():
+            continue
+        inc = np.abs(np.diff(of_z(z), axis=0))[consecutive].max(axis=0)
+        rate = inc if rate is None else np.maximum(rate, inc)
+    if rate is None:
+        raise ConfigError("no two selected samples are consecutive in time: the rate bounds cannot be "
+                          "taken from data; select longer runs (coverage.n_segments, segment_steps)")
+    return rate
+
+
 def _trajectory_bounds(runs, of_z, names, margin: float) -> dict:
     """Range and largest increment of each parameter over the selected runs (SLTV descriptions).
 
-    Increments are taken between consecutive in-envelope samples of a run, so a step across
-    samples removed outside the envelope counts too (conservative).
+    The range is ``[min, max]`` of the parameters over every stored sample of the runs (the
+    samples inside H), widened by ``margin * (max - min)`` on both sides; the rate is the largest
+    ``|v(k+1) - v(k)|`` over samples consecutive in the simulation (:func:`_increment_bound`),
+    times ``1 + margin``. Each entry records the ``margin``.
+
+    Parameters
+    ----------
+    runs : CoverageData
+        The selected runs (their samples and simulation steps).
+    of_z : callable
+        ``z_bar -> parameters`` (rho = W1 z_bar, eq. (10), or the CFNN's mu = eta(rho), eq. (11)).
+    names : sequence of str
+        Parameter names, in the order of ``of_z``'s columns.
+    margin : float
+        Relative margin (``iqc.margin``).
     """
-    lo = hi = rate = None
-    for z in runs:
-        if len(z) == 0:
-            continue
-        values = of_z(z)
-        lo = values.min(axis=0) if lo is None else np.minimum(lo, values.min(axis=0))
-        hi = values.max(axis=0) if hi is None else np.maximum(hi, values.max(axis=0))
-        inc = np.abs(np.diff(values, axis=0)).max(axis=0) if len(values) > 1 else np.zeros(values.shape[1])
-        rate = inc if rate is None else np.maximum(rate, inc)
-    if lo is None:
+    values = [of_z(z) for z in runs.runs if len(z)]
+    if not values:
         raise ConfigError("no coverage sample was selected; the parameter bounds cannot be taken from data")
+    every = np.concatenate(values)
+    lo, hi = every.min(axis=0), every.max(axis=0)
+    rate = _increment_bound(runs.runs, runs.steps, of_z) * (1.0 + margin)
     pad = margin * (hi - lo)
-    return {n: {"range": [float(lo[i] - pad[i]), float(hi[i] + pad[i])], "rate": float(rate[i])}
-            for i, n in enumerate(names)}
+    return {n: {"range": [float(lo[i] - pad[i]), float(hi[i] + pad[i])], "rate": float(rate[i]),
+                "margin": float(margin)} for i, n in enumerate(names)}

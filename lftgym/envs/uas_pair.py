@@ -31,25 +31,32 @@ UAS_SIGNALS = ("wind_n", "wind_e", "wind_d", "fpa", "heading")
 UAS_BOUNDS = {"wind_n": (-3.0, 3.0), "wind_e": (-3.0, 3.0), "wind_d": (-1.0, 1.0),
               "fpa": (-0.05, 0.05), "heading": (-0.2, 0.2)}
 
-#: default search box |d_i| <= box of the normalised disturbance, by channel group: wind 10 m/s
-#: (vertical 5 m/s), turbulence 10 (a slow d_turb of 10 is a gust of about 24 m/s at light
-#: intensity), sensor noise 200 sigma (a slow attitude error of 0.5 rad). Wide enough that the
-#: search reaches the edge of H in every direction; runs that leave H count only up to there.
-DISTURBANCE_BOX = {"wind_n": 10.0, "wind_e": 10.0, "wind_d": 5.0, "turb": 10.0, "noise": 200.0}
-
 #: the kinds of UAS pair (see :class:`UASPair`)
 PAIR_KINDS = ("iqc", "eom", "gain")
 
 
-def disturbance_bounds(names) -> dict[str, tuple[float, float]]:
-    """The default box ``(-b, b)`` of each disturbance channel in ``names`` (:data:`DISTURBANCE_BOX`)."""
-    out = {}
-    for name in names:
-        b = DISTURBANCE_BOX.get(name, DISTURBANCE_BOX.get(name.split("_")[0]))
-        if b is None:
-            raise ConfigError(f"no default box for disturbance channel {name!r}")
-        out[name] = (-b, b)
-    return out
+def edge_amplitudes(loop, envelope, *, n_freq: int = 400) -> np.ndarray:
+    """Per disturbance channel, the amplitude that takes the linear loop to the edge of H.
+
+    For channel ``i`` alone, the amplitude ``b_i`` of a sinusoid at its most effective frequency
+    that brings some envelope variable of the linear closed loop at trim
+    (:meth:`ClosedLoop.linear_closed_loop`, with ``u_bar`` from the interconnection) to the
+    nearer of its bounds: ``b_i = min_j room_j / max_w |G_ji(e^{jw})|`` on a grid of ``n_freq``
+    frequencies (log-spaced from 1e-4 rad/sample to pi, and 0). The default search box is
+    ``|d_i| <= b_i``: wide enough to reach the edge of H in every channel, no wider than needed.
+    """
+    cl, ic = loop.linear_closed_loop(), loop.linear_interconnection()
+    n = cl.A.shape[0]
+    C = np.vstack([cl.C, np.hstack([ic.D[:, :12], ic.C])])            # [x_bar; u_bar]
+    D = np.vstack([cl.D, ic.D[:, 12:]])
+    cols = uas_envelope_columns(envelope)
+    trim = uas_absolute(loop, np.zeros(12), np.zeros(6), cols)
+    room = np.minimum(envelope.upper - trim, trim - envelope.lower)
+    peak = np.zeros((len(cols), cl.B.shape[1]))
+    for w in np.concatenate([[0.0], np.logspace(-4.0, np.log10(np.pi), n_freq - 1)]):
+        G = C[cols] @ np.linalg.solve(np.exp(1j * w) * np.eye(n) - cl.A, cl.B) + D[cols]
+        peak = np.maximum(peak, np.abs(G))
+    return np.min(room[:, None] / np.maximum(peak, 1e-300), axis=0)
 
 
 def uas_envelope_columns(envelope) -> np.ndarray:
@@ -134,7 +141,8 @@ class UASPair(ErrorPair):
 
     The output is ``x_bar`` (12) and ``d`` (18 channels, normalised; names
     :attr:`ClosedLoop.disturbance_names`) is the searched signal itself; channels not searched
-    are 0. Scenario: straight-and-level flight at trim. A sample is valid while the reference's
+    are 0; the default box of each channel is :func:`edge_amplitudes`. Scenario:
+    straight-and-level flight at trim. A sample is valid while the reference's
     envelope variables lie in ``envelope`` and, with ``scheduling_bounds``, the model's
     scheduling lies in them; both loops finite.
 
@@ -201,7 +209,8 @@ class UASPair(ErrorPair):
             self._bounds = (lo, hi)
         self.dt = self.reference.dt
         self.signal_names = self.reference.disturbance_names
-        self.default_bounds = disturbance_bounds(self.signal_names)
+        self.edge = edge_amplitudes(self.reference, self.envelope)
+        self.default_bounds = {n: (-b, b) for n, b in zip(self.signal_names, self.edge)}
         self.initial_values = dict.fromkeys(self.signal_names, 0.0)     # d ramps up from 0 (trim)
         self.default_interpolation = "linear"
         self._trim_fpa = float(self.reference.trim.flight_path_angle)
