@@ -176,6 +176,10 @@ class Case(ABC):
         zero = zero_model(self.system.n, self.system.nu, self.performance_outputs)
         return self.error_env((zero, None), cfg)
 
+    def disturbance(self) -> dict[str, Any] | None:
+        """The disturbance's channels, units and gains per group (None: d is the input, unscaled)."""
+        return None
+
     performance_outputs: int
 
     @abstractmethod
@@ -257,14 +261,37 @@ class UASCase(Case):
 
     def _env(self, pair, cfg: ErrorGainConfig) -> ErrorGain:
         """The env on ``pair`` searching ``cfg.signals`` (default: every channel of d) in the
-        pair's default boxes (:func:`lftgym.envs.uas_pair.edge_amplitudes`)."""
+        pair's default box (:meth:`lftgym.envs.uas_pair.UASPair.box`)."""
         names = list(pair.signal_names)
         chosen = names if cfg.signals is None else list(cfg.signals)
         unknown = [n for n in chosen if n not in names]
         if unknown:
             raise ConfigError(f"error_gain.signals {unknown} are not channels of the UAS disturbance {names}")
-        return ErrorGain(pair=pair, signals={n: pair.default_bounds[n] for n in chosen}, noise_seed=cfg.seed,
+        return ErrorGain(pair=pair, signals=pair.box(chosen), noise_seed=cfg.seed,
                          **segmentation(cfg, self.dt, horizon_s=60.0, segment_s=5.0))
+
+    def disturbance(self) -> dict[str, Any]:
+        """The normalised disturbance d: channels, units, the per-sample scale of the physical
+        disturbance in those units, and the linear loop's H-inf norm per input group, in d's units
+        and in the physical units used before (noise in the states' units, turbulence per unit
+        variance of its held samples)."""
+        from lftgym.control.hinf import hinf_norm
+        from lftgym.statespace import StateSpace
+        loop = self.loop
+        cl = loop.linear_closed_loop()
+        groups = {"wind": slice(0, 3), "turbulence": slice(3, 6), "sensor noise": slice(6, 18), "all": slice(0, 18)}
+        physical = cl.B.copy()
+        physical[:, 3:6] *= np.sqrt(np.pi / loop.dt)
+        physical[:, 6:] /= loop.measurement_sigmas
+
+        def norm(B, cols):
+            return float(hinf_norm(StateSpace(cl.A, B[:, cols], cl.C, cl.D[:, cols], cl.dt))[0])
+
+        return {"channels": list(loop.disturbance_names),
+                "units": ["m/s"] * 3 + ["unit intensity"] * 3 + ["sigma"] * 12,
+                "scale": [1.0] * 3 + [float(np.sqrt(np.pi / loop.dt))] * 3 + [1.0] * 12,
+                "hinf_by_group": {g: norm(cl.B, c) for g, c in groups.items()},
+                "hinf_by_group_physical": {g: norm(physical, c) for g, c in groups.items()}}
 
     def error_env(self, model: Model, cfg: ErrorGainConfig, *, kind: str = "iqc",
                   scheduling_bounds=None) -> ErrorGain:

@@ -122,12 +122,15 @@ class CFNNConfig:
 
     ms: list[int] | None = None
     """Reduced sizes; None: l-1 .. 1."""
-    epochs: int = 30
-    patience: int = 8
+    epochs: int = 500
+    """Epoch cap; training is meant to end by early stopping (the stage records ``stopped``)."""
+    patience: int = 20
+    """Epochs without a lower loss on the held-out runs before training stops (early stopping)."""
     lr: float = 1e-3
     sigma_bar: float = 1e-6
     batch_size: int = 128
     val_fraction: float = 0.2
+    """Share of the samples held out for validation, as whole runs (flights the network has not seen)."""
     max_seconds: float | None = 60.0
     """Wall-clock budget of one training (s)."""
     seed: int = 0
@@ -170,6 +173,9 @@ class ErrorGainConfig:
     seed: int = 0
     sandwich_budget: int = 256
     """Budget of the falsification of the nonlinear closed loop's gain ||x_bar|| / ||d||."""
+    workers: int = 2
+    """Searches (one per m, and the sandwich) run at once in child processes; not part of the
+    stage keys, so changing it recomputes nothing."""
 
 
 @dataclass
@@ -249,7 +255,7 @@ QUICK: dict[str, Any] = {
     "pnlss": {"samples": 600},
     "coverage": {"budget": 24, "database": 16, "n_segments": 4, "segment_steps": 25},
     "cfnn": {"ms": [2, 1], "epochs": 3, "patience": 2, "max_seconds": 10.0},
-    "error_gain": {"budget": 32, "horizon_s": 20.0, "sandwich_budget": 32},
+    "error_gain": {"budget": 32, "horizon_s": 10.0, "segment_s": 2.5, "sandwich_budget": 32},
     "iqc": {"ms": [0], "basis_length": 1, "grid": 12, "max_rounds": 3, "timeout_s": 45.0},
 }
 
@@ -331,7 +337,7 @@ def validate(config: StudyConfig) -> None:
     _at_least(config, 2, "pnlss.samples")
     _at_least(config, 1, "coverage.budget", "coverage.database", "coverage.n_segments",
               "coverage.segment_steps", "coverage.bins", "coverage.patience", "cfnn.epochs",
-              "cfnn.batch_size", "error_gain.budget", "error_gain.sandwich_budget", "iqc.workers",
+              "cfnn.batch_size", "error_gain.budget", "error_gain.sandwich_budget", "error_gain.workers", "iqc.workers",
               "iqc.basis_length")
     _at_least(config, 2, "pnlss.degree", "iqc.grid")
     _at_least(config, 0, "cfnn.patience", "coverage.L_v", "iqc.max_rounds", "iqc.margin", "choice.max_ratio")

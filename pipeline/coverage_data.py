@@ -1,17 +1,27 @@
 """Selection of simulation runs into the CFNN's training set (the paper's Section VI-2).
 
 Falsification with the Coverage environment produces a database of runs, each with its samples
-inside the envelope and its spread V_i. Runs with V_i < L_v are rejected; from the rest, runs are
-added greedily, each step the one that leaves the selected samples most uniform, while the modified
-L2-star discrepancy (MD, as scipy.stats.qmc.discrepancy with method "MD") keeps improving; the
-occupied cells of a uniform grid of the normalised envelope are reported beside it.
+inside the envelope and its spread V_i. Runs with V_i < L_v are rejected (:func:`default_min_spread`
+derives L_v from the envelope when none is given); from the rest, runs are added one at a time
+while the modified L2-star discrepancy (MD, as scipy.stats.qmc.discrepancy with method "MD";
+lower is more uniform) of the selected samples keeps improving: the selection stops after
+``patience`` additions without a new best MD and is cut back to the best. The order of additions
+is
+
+- ``"grid"`` (the paper's uniform gridding): the normalised envelope is cut into ``bins`` cells per
+  variable; each step adds the run that occupies the most cells still empty, ties (e.g. once every
+  reachable cell is occupied) going to the run that leaves the cell counts most even (the least
+  sum of squared cell shares);
+- ``"discrepancy"``: each step adds the run that gives the lowest MD.
 
 The MD of a union of runs is computed exactly from per-run sums: with ``a_ik = |x_ik - 1/2|``,
 ``MD^2 = (19/12)^d - (2/n) sum_i f(x_i) + (1/n^2) sum_ij g(x_i, x_j)``,
 ``f(x) = prod_k (5/3 - a_k/4 - a_k^2/4)``,
 ``g(x, y) = prod_k (15/8 - a_k/4 - b_k/4 - 3|x_k - y_k|/4 + |x_k - y_k|^2/2)``
 (Hickernell 1998), so the sums of f over each run and of g over each pair of runs are formed once and
-every candidate set is scored in O(1); the greedy order needs no subsampling.
+every candidate set is scored in O(1). The pair sums cost (total samples)^2 kernel entries, so
+with more than ``md_samples`` samples in the database the MD is taken over every ``stride``-th sample
+of each run (consecutive samples of a flight, one sample time apart, are strongly correlated).
 """
 
 from __future__ import annotations
@@ -36,6 +46,34 @@ class RunSelection:
     """Indices of runs rejected for a spread below the threshold."""
     occupied_cells: int
     """Grid cells occupied by the selected samples."""
+    method: str = "grid"
+    """Order of additions: ``"grid"`` or ``"discrepancy"`` (module docstring)."""
+    min_spread: float = 0.0
+    """The threshold L_v applied."""
+    stride: int = 1
+    """Every ``stride``-th sample of each run entered the MD."""
+
+
+def default_min_spread(uniform_spread: float, fraction: float) -> float:
+    """The default spread threshold ``L_v = fraction^2 * V_H``.
+
+    ``V_H`` (``uniform_spread``) is the spread of a run of the full horizon whose samples are
+    uniform over the envelope H; ``fraction^2 * V_H`` is that of a run uniform over H shrunk by
+    ``fraction`` about the operating point (the spread is quadratic in the deviations). A run
+    below it is, in the mean square over the whole horizon, no further from the operating point
+    than such a small central box: its samples cluster about trim, or it left H early and
+    contributes few samples, which are the runs Section VI-2 rejects.
+
+    Parameters
+    ----------
+    uniform_spread : float
+        ``V_H``, e.g. :attr:`pipeline.cases.CoverageData.uniform_spread`.
+    fraction : float
+        Linear size of the central box, a fraction of H in [0, 1].
+    """
+    if not 0.0 <= fraction <= 1.0:
+        raise ConfigError(f"the L_v fraction must lie in [0, 1], got {fraction}")
+    return float(fraction ** 2 * uniform_spread)
 
 
 class _RunSums:
@@ -68,9 +106,15 @@ class _RunSums:
         return (19 / 12) ** self.d - 2 * f / n + g / n ** 2
 
 
-def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: float, bins: int = 3,
-                patience: int = 2) -> RunSelection:
-    """Greedy selection of runs by MD discrepancy, stopped when it stops improving.
+def _cells(unit: np.ndarray, bins: int) -> np.ndarray:
+    """Flat grid-cell index of each sample of the unit cube, ``bins`` cells per variable."""
+    idx = np.clip((np.clip(unit, 0.0, 1.0) * bins).astype(np.int64), 0, bins - 1)
+    return np.ravel_multi_index(idx.T, (bins,) * unit.shape[1]) if unit.shape[1] else np.zeros(len(unit), int)
+
+
+def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: float, method: str = "grid",
+                bins: int = 3, patience: int = 2, md_samples: int = 8000) -> RunSelection:
+    """Runs added in the ``method``'s order while the MD discrepancy improves (module docstring).
 
     Parameters
     ----------
@@ -78,36 +122,56 @@ def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: floa
         Each run's in-envelope samples, normalised to the unit cube (``Envelope.normalise``).
     spreads : array (n_runs,)
         The spread V_i of each run; runs with ``V_i < min_spread`` (the paper's L_v) are rejected.
+    method : {"grid", "discrepancy"}
+        Order of additions: the paper's uniform gridding, or the lowest MD each step.
     bins : int
-        Grid cells per dimension of the reported occupancy.
+        Grid cells per dimension (of the gridding, and of the reported occupancy).
     patience : int
         Additions without a new best discrepancy after which the selection stops; the selection
         is cut back to the best point.
+    md_samples : int
+        Most samples entering the MD: beyond it every ``stride``-th sample of each run is used.
     """
     spreads = np.asarray(spreads, dtype=float)
     if len(unit_samples) != spreads.size:
         raise ConfigError(f"{len(unit_samples)} runs but {spreads.size} spreads")
-    if bins < 1 or patience < 1:
-        raise ConfigError("bins and patience must be >= 1")
+    if method not in ("grid", "discrepancy"):
+        raise ConfigError(f"selection method must be 'grid' or 'discrepancy', got {method!r}")
+    if bins < 1 or patience < 1 or md_samples < 1:
+        raise ConfigError("bins, patience and md_samples must be >= 1")
     rejected = tuple(int(i) for i in np.flatnonzero(spreads < min_spread))
     candidates = [i for i in range(spreads.size) if spreads[i] >= min_spread and len(unit_samples[i])]
     if not candidates:
         raise ConfigError(f"no run has a spread >= L_v = {min_spread:g} (largest: "
                           f"{spreads.max() if spreads.size else float('nan'):g}); lower L_v or search longer")
-    sums = _RunSums([unit_samples[i] for i in candidates])
+    total = sum(len(unit_samples[i]) for i in candidates)
+    stride = max(1, -(-total // int(md_samples)))
+    sums = _RunSums([np.asarray(unit_samples[i], float)[::stride] for i in candidates])
+    cells = [_cells(np.asarray(unit_samples[i], float), bins) for i in candidates]
+    occupied_ids, inverse = np.unique(np.concatenate(cells), return_inverse=True)
+    counts = np.zeros((len(candidates), occupied_ids.size))
+    np.add.at(counts, (np.repeat(np.arange(len(candidates)), [len(c) for c in cells]), inverse), 1.0)
     chosen: list[int] = []                      # positions in candidates
     n = f = g = 0.0
+    filled = np.zeros(occupied_ids.size)        # cell counts of the selected samples
     history: list[float] = []
     best, since_best = np.inf, 0
     remaining = np.arange(len(candidates))
     while remaining.size and since_best < patience:
-        cross = sums.g[np.ix_(remaining, chosen)].sum(axis=1) if chosen else 0.0
+        cross = sums.g[np.ix_(remaining, chosen)].sum(axis=1) if chosen else np.zeros(remaining.size)
         scores = sums.discrepancy(n + sums.n[remaining], f + sums.f[remaining],
                                   g + 2 * cross + sums.g[remaining, remaining])
-        k = int(np.argmin(scores))              # ties go to the earlier run
+        if method == "discrepancy":
+            k = int(np.argmin(scores))          # ties go to the earlier run
+        else:
+            new_cells = ((filled == 0) & (counts[remaining] > 0)).sum(axis=1)
+            after = filled + counts[remaining]
+            evenness = np.sum(after ** 2, axis=1) / after.sum(axis=1) ** 2
+            k = int(np.lexsort((evenness, -new_cells))[0])
         pick = int(remaining[k])
-        g += 2 * (cross[k] if chosen else 0.0) + sums.g[pick, pick]
+        g += 2 * cross[k] + sums.g[pick, pick]
         n, f = n + sums.n[pick], f + sums.f[pick]
+        filled += counts[pick]
         chosen.append(pick)
         remaining = np.delete(remaining, k)
         history.append(float(scores[k]))
@@ -117,6 +181,5 @@ def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: floa
             since_best += 1
     keep = int(np.argmin(history)) + 1
     indices = tuple(candidates[i] for i in chosen[:keep])
-    selected = np.clip(np.concatenate([unit_samples[i] for i in indices]), 0.0, 1.0)
-    cells = {tuple(c) for c in np.clip((selected * bins).astype(int), 0, bins - 1)}
-    return RunSelection(indices, tuple(history[:keep]), rejected, len(cells))
+    occupied = int(np.count_nonzero(counts[chosen[:keep]].sum(axis=0)))
+    return RunSelection(indices, tuple(history[:keep]), rejected, occupied, method, float(min_spread), stride)

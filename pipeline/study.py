@@ -207,17 +207,23 @@ class Study:
         for m in chosen:
             models[m] = self._model(m, l, lpv, W1, lfts, reduced, runs)
 
-        eg = asdict(cfg.error_gain)
+        eg = {k: v for k, v in asdict(cfg.error_gain).items() if k != "workers"}
         eg_settings = {**case_key, **{k: v for k, v in eg.items() if k != "sandwich_budget"}}
-        sandwich_settings = {**case_key, **{k: v for k, v in eg.items() if k not in ("budget", "monte_carlo")}}
-        errors = {}
-        for m in chosen:
-            errors[m], _ = self._stage(f"error-m{m}", {**eg_settings, "bounds": models[m]["bounds"]},
-                                       lambda m=m: self._error_gain(case, models[m]),
-                                       {"model": models[m]["key"]})
+        sandwich_settings = {**case_key, **{k: v for k, v in eg.items() if k not in ("budget", "monte_carlo", "pairs")}}
+        searches = {f"error-m{m}": ({**eg_settings, "bounds": models[m]["bounds"]},
+                                    lambda m=m: self._error_gain(case, models[m]), {"model": models[m]["key"]})
+                    for m in chosen}
+        searches["sandwich"] = (sandwich_settings, lambda: self._sandwich(case), None)
+        found = self._parallel_stages(searches, cfg.error_gain.workers)
+        errors = {m: found[f"error-m{m}"] for m in chosen}
         res["error_gain"] = errors
-        sandwich, _ = self._stage("sandwich", sandwich_settings, lambda: self._sandwich(case))
-        res["sandwich"] = sandwich
+        res["sandwich"] = found["sandwich"]
+        disturbance, _ = self._stage("disturbance", case_key, case.disturbance)
+        if disturbance is not None:
+            res["disturbance"] = disturbance
+            log.info("linear loop H-inf norm per input group (normalised d; physical units before): %s",
+                     ", ".join(f"{g} {v:.4g} ({disturbance['hinf_by_group_physical'][g]:.4g})"
+                               for g, v in disturbance["hinf_by_group"].items()))
 
         iqc_settings = {**case_key, **{k: v for k, v in asdict(cfg.iqc).items() if k not in ("ms", "workers")}}
         analysed = [m for m in chosen if cfg.iqc.ms is None or m in cfg.iqc.ms]
@@ -399,6 +405,49 @@ class Study:
         return {"gain": res["best"], "curve": res["curve"], "seconds": res["seconds"], "agent": c.agent,
                 "n_simulations": res["n_simulations"], "invalid": res["invalid"],
                 "horizon_s": env.horizon * case.dt}
+
+    def _parallel_stages(self, stages: dict[str, tuple], workers: int) -> dict[str, Any]:
+        """Independent stages ``name -> (settings, compute, inputs)``, up to ``workers`` at once.
+
+        Cached stages are read; the others run in child processes (forked, single-threaded BLAS)
+        and are stored as they end. A failure stops the others and raises :class:`StageError`
+        (the stages stored so far are kept). Returns ``name -> value``.
+        """
+        values: dict[str, Any] = {}
+        pending, running = [], {}
+        for name, (settings, compute, inputs) in stages.items():
+            key, art = self.cache.lookup(name, settings, inputs)
+            if art is not None:
+                values[name] = art.value
+                self.stages[name] = art.entry()
+            else:
+                pending.append((name, key, compute))
+        try:
+            while pending or running:
+                while pending and len(running) < max(1, workers):
+                    name, key, compute = pending.pop(0)
+                    log.info("stage %s: started", name)
+                    running[name] = (key, _Child(compute))
+                for name, (key, child) in list(running.items()):
+                    out = child.poll()
+                    if out is None:
+                        continue
+                    child.stop()
+                    del running[name]
+                    if out[0] == "error":
+                        raise StageError(f"stage {name} failed: {out[1]}; the stages before it are stored, "
+                                         "rerun to resume once it is fixed")
+                    seconds = time.perf_counter() - child.start
+                    art = self.cache.save(name, key, out[1], seconds=seconds)
+                    log.info("stage %s: done in %.1f s", name, seconds)
+                    values[name] = out[1]
+                    self.stages[name] = art.entry()
+                if running:
+                    time.sleep(0.2)
+        finally:
+            for _, child in running.values():
+                child.stop()
+        return values
 
     def _iqc_stages(self, case: Case, models: dict, analysed: list[int], errors: dict, settings: dict) -> dict:
         """The ``iqc-m<m>-<label>`` stages, up to ``iqc.workers`` analyses at once in child processes.
@@ -617,7 +666,8 @@ def _trajectory_bounds(runs, of_z, names, margin: float) -> dict:
     """Range and largest increment of each parameter over the selected runs (SLTV descriptions).
 
     The range is ``[min, max]`` of the parameters over every stored sample of the runs (the
-    samples inside H), widened by ``margin * (max - min)`` on both sides; the rate is the largest
+    samples inside H) and the operating point (``z_bar = 0``, where every falsification run of
+    ``Delta_E`` starts), widened by ``margin * (max - min)`` on both sides; the rate is the largest
     ``|v(k+1) - v(k)|`` over samples consecutive in the simulation (:func:`_increment_bound`),
     times ``1 + margin``. Each entry records the ``margin``.
 
@@ -635,7 +685,8 @@ def _trajectory_bounds(runs, of_z, names, margin: float) -> dict:
     values = [of_z(z) for z in runs.runs if len(z)]
     if not values:
         raise ConfigError("no coverage sample was selected; the parameter bounds cannot be taken from data")
-    every = np.concatenate(values)
+    trim = of_z(np.zeros((1, runs.runs[0].shape[1])))
+    every = np.concatenate([*values, trim])
     lo, hi = every.min(axis=0), every.max(axis=0)
     rate = _increment_bound(runs.runs, runs.steps, of_z) * (1.0 + margin)
     pad = margin * (hi - lo)

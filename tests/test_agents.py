@@ -8,7 +8,7 @@ from test_agents_doubles import QuadraticEnv
 
 import agents
 from agents.base import BudgetExceeded, CountingEvaluator, FalsificationResult
-from lftgym.errors import ConfigError
+from lftgym.errors import ConfigError, ShapeError
 
 BLACK_BOX = {
     "monte-carlo": {},
@@ -97,6 +97,16 @@ def test_counting_evaluator_refuses_beyond_budget():
     ev.evaluate(np.zeros(env.param_dim))
     with pytest.raises(BudgetExceeded):
         ev.reserve(1)
+
+
+def test_counting_evaluator_rejects_bad_batches_before_spending():
+    env = CountingQuadratic()
+    ev = CountingEvaluator(env, FalsificationResult(agent="t", seed=0, budget=5))
+    for bad, match in ((np.zeros((0, env.param_dim)), "empty batch"), (np.zeros((2, env.param_dim + 1)), "shape"),
+                       (np.full((1, env.param_dim), np.nan), "NaN"), (np.zeros((1, env.param_dim), complex), "real")):
+        with pytest.raises(ShapeError, match=match):
+            ev.evaluate(bad)
+    assert ev.used == 0 and env.rows == 0
 
 
 def test_result_round_trips_through_json(tmp_path):

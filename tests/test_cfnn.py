@@ -109,14 +109,16 @@ def test_cfnn_training_drives_loss_near_zero_on_rank_m_data(lpv3):
     rho = z @ W1.T
     t = TorchPolyLPV(lpv3)
     baseline = t.mean_data_loss(rho, np.tile(rho.mean(0), (rho.shape[0], 1)), z)   # m = 0
-    fit = CFNN(m=1, init="random", sigma_bar=0.0, lr=3e-2, max_epochs=60, patience=60,
+    # The data's line does not pass through rho = 0, so the decoder needs its bias (eq. (12) as it
+    # stands, not the trim-exact form, whose rho_hat spans a subspace through 0).
+    fit = CFNN(m=1, init="random", sigma_bar=0.0, lr=3e-2, max_epochs=60, patience=60, trim_exact=False,
                seed=1).fit(lpv3, W1, z)
     # From a random start near the m = 0 loss to below 1 % of it; tanh makes the exact inverse
     # a limit (small encoder weights, large decoder weights), so the loss keeps falling slowly.
     assert fit.history_[0]["val_loss"] > 0.3 * baseline and fit.best_epoch_ > 30
     assert fit.val_loss_ < 1e-2 * baseline
     # A network whose decoder inverts its encoder (PCA start, tanh in its linear range): ~0.
-    inverse = CFNN(m=1, max_epochs=1, seed=1).fit(lpv3, W1, z)
+    inverse = CFNN(m=1, max_epochs=1, trim_exact=False, seed=1).fit(lpv3, W1, z)
     assert inverse.history_[0]["val_loss"] < 1e-5 * baseline
 
 
@@ -236,3 +238,54 @@ def test_trajectories_are_split_whole(lpv3):
     # Whole flights: each held-out trajectory's 40 samples are all in validation.
     assert np.all(np.bincount(d.val // 40, minlength=10)[np.unique(d.val // 40)] == 40)
     np.testing.assert_array_equal(d.z, z.reshape(-1, 5))
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_reduced_model_at_trim_is_the_linearisation_for_every_m(exact):
+    """Trim-exact CFNN: A_hat(mu(0)) = A_d and B_hat(mu(0)) = B_d (eq. (9) at trim) for every m."""
+    l = 4
+    lpv = random_lpv(l, 3, seed=21, density=0.6)
+    nx = lpv.nx
+    A_d, B_d = lpv.terms[(0,) * l][:nx, :nx], lpv.terms[(0,) * l][:nx, nx:]   # M(0): the linearisation
+    W1 = selection(l, nx + lpv.nu + 1)[:, :nx + lpv.nu]
+    z = 0.5 * np.random.default_rng(22).normal(size=(600, nx + lpv.nu)) + 0.3   # off-centre data
+    errors = []
+    for m in range(1, l):
+        red = CFNN(m=m, max_epochs=3, trim_exact=exact, seed=0).fit(lpv, W1, z).reduce()
+        mu0 = red.encoder(np.zeros((1, nx + lpv.nu)))
+        M = red.lpv.matrices(mu0)[0]
+        errors.append(max(np.abs(M[:nx, :nx] - A_d).max(), np.abs(M[:nx, nx:] - B_d).max()))
+        if exact:
+            assert np.all(mu0 == 0.0) and np.all(red.b == 0.0)
+    scale = np.abs(lpv.terms[(0,) * l]).max()
+    if exact:
+        assert max(errors) <= 1e-13 * scale
+    else:          # eqs. (11)-(12) unconstrained, trained on data away from trim: not exact there
+        assert min(errors) > 1e-6 * scale
+
+
+def test_runs_are_held_out_whole_by_group(lpv3):
+    from pipeline.cfnn import prepare_data
+
+    sizes = [50, 120, 80, 200, 30, 90, 60, 70]
+    z = np.random.default_rng(23).normal(size=(sum(sizes), 5))
+    groups = np.repeat(np.arange(len(sizes)), sizes)
+    d = prepare_data(lpv3, selection(3, 5), z, m=1, val_fraction=0.2, min_train=128, seed=0, groups=groups)
+    assert d.split == "runs" and np.intersect1d(d.val, d.train).size == 0
+    assert d.val.size + d.train.size == z.shape[0]
+    held = np.unique(groups[d.val])
+    assert np.intersect1d(held, np.unique(groups[d.train])).size == 0       # no run on both sides
+    # runs are added until the validation set holds at least 20 % of the samples, then no more
+    assert 0.2 * z.shape[0] <= d.val.size < 0.2 * z.shape[0] + max(sizes[g] for g in held)
+
+
+def test_training_records_what_ended_it(lpv3):
+    z = np.random.default_rng(24).normal(size=(600, 5))
+    W1, groups = selection(3, 5), np.repeat(np.arange(6), 100)
+    epochs = CFNN(m=1, max_epochs=2, patience=50, seed=0).fit(lpv3, W1, z, groups=groups)
+    assert epochs.stopped_ == "epochs" and len(epochs.history_) == 3 and epochs.split_ == "runs"
+    # a step too small to change any weight: the validation loss never improves
+    early = CFNN(m=1, lr=1e-300, max_epochs=50, patience=3, seed=0).fit(lpv3, W1, z, groups=groups)
+    assert early.stopped_ == "early" and len(early.history_) == 4 and early.best_epoch_ == 0
+    timed = CFNN(m=1, max_epochs=50, patience=50, max_seconds=0.0, seed=0).fit(lpv3, W1, z)
+    assert timed.stopped_ == "time" and len(timed.history_) == 2 and timed.split_ == "samples"

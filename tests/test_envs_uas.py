@@ -213,3 +213,37 @@ def test_uas_bad_actions_and_batches():
                        (np.array([["a"] * env.param_dim]), "real")):
         with pytest.raises(ShapeError, match=match):
             env.evaluate(bad)
+
+
+def test_exact_gain_of_the_linear_loop_in_the_uas_parametrisation(loops):
+    """The UAS parametrisation of d (18 channels, piecewise linear from 0, one knot per segment) on
+    the linear closed loop d -> x_bar: the env's best over its class is the top generalised
+    eigenvalue, computed here from a hand-built interpolation matrix and scipy's dlsim."""
+    from scipy.linalg import eigh
+    from scipy.signal import dlsim
+
+    from lftgym.envs import LTIPair, exact_gain
+    from lftgym.envs.uas_pair import UASPair
+    cl = loops[0].linear_closed_loop()
+    zero = (np.zeros((1, 1)), np.zeros((1, 18)), np.zeros((12, 1)), np.zeros((12, 18)))
+    box = UASPair().box(loops[0].disturbance_names)
+    n_seg, steps = 4, 15
+    pair = LTIPair((cl.A, cl.B, cl.C, cl.D), zero, input_names=loops[0].disturbance_names)
+    pair.initial_values = dict.fromkeys(box, 0.0)          # d ramps from 0, as in the UAS pairs
+    env = ErrorGain(pair=pair, signals=box, n_segments=n_seg, segment_steps=steps, interpolation="linear")
+    gain, best = exact_gain(env)
+    # L: parameter (segment k, channel c) -> d; the knot of segment k is reached at sample (k + 1) steps
+    horizon, P = n_seg * steps, n_seg * 18
+    t = np.arange(horizon) / steps
+    L = np.zeros((horizon * 18, P))
+    for k in range(n_seg):
+        hat = np.interp(t, np.arange(n_seg + 1), np.eye(n_seg + 1)[k + 1])
+        for c, name in enumerate(loops[0].disturbance_names):
+            d = np.zeros((horizon, 18))
+            d[:, c] = box[name][1] * hat
+            L[:, k * 18 + c] = d.ravel()
+    F = np.column_stack([dlsim((cl.A, cl.B, cl.C, cl.D, cl.dt), L[:, j].reshape(horizon, 18))[1].ravel()
+                         for j in range(P)])
+    lam = eigh(F.T @ F, L.T @ L, eigvals_only=True)[-1]
+    assert gain == pytest.approx(np.sqrt(lam), rel=1e-8)
+    assert env.evaluate(best)[0] == pytest.approx(gain, rel=1e-9)

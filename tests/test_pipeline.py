@@ -202,3 +202,25 @@ def test_analysis_past_its_time_limit_is_stopped_and_recorded(quick_run, tmp_pat
     for key, entry in again["iqc"].items():
         assert entry["status"] == "timeout" and entry["gamma"] is None
         assert not again["stages"][f"iqc-m{key}"]["from_cache"]   # stored: a rerun reads it
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"error_gain": {"horizon_s": 4.0, "segment_s": 5.0}}, "shorter than one segment"),
+    ({"error_gain": {"horizon_s": -1.0}}, "error_gain.horizon_s must lie in"),
+    ({"error_gain": {"pairs": ["iqc", "full"]}}, "error_gain.pairs"),
+])
+def test_error_gain_settings_are_checked_before_any_stage(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(overrides=overrides)
+
+
+def test_uas_error_env_segments_and_channels():
+    """The default UAS error env: 60 s in 12 segments of 5 s, every channel of d, boxes from H's edge."""
+    from pipeline.cases import make_case
+    case = make_case(load_config())
+    env = case.gain_env(load_config().error_gain)
+    assert (env.n_segments, env.segment_steps, env.horizon * case.dt) == (12, 250, pytest.approx(60.0))
+    assert env.signals.names == case.loop.disturbance_names and env.param_dim == 12 * 18
+    np.testing.assert_allclose(env.signals.upper, env.pair.edge / np.sqrt(18))
+    with pytest.raises(ConfigError, match="not channels of the UAS disturbance"):
+        case.gain_env(load_config(overrides={"error_gain": {"signals": ["gust"]}}).error_gain)

@@ -18,23 +18,35 @@ DEFAULT_INITIAL_STATES = ("p", "q", "r", "u", "v", "w", "phi", "theta", "psi")
 GRAVITY = 9.81
 
 
-def coverage_bounds(envelope, airspeed: float) -> dict[str, tuple[float, float]]:
-    """Default search boxes of the manoeuvre signals of the Coverage env.
+def coverage_bounds(envelope, trim) -> dict[str, tuple[float, float]]:
+    """Default search boxes of the manoeuvre signals of the Coverage env, derived from H.
 
-    The steady wind as :data:`~lftgym.envs.uas_pair.UAS_BOUNDS`; the flight-path angle within
-    +-``MAX_FPA_DEG`` (the climbs and descents of the flights the default envelope H was
-    derived from, :mod:`lftgym.systems.uas.envelope`); the turn rate of a steady coordinated turn
-    at the smaller of H's two bank-angle bounds, ``tan(phi) = V psi_dot / g``, so that the
-    turns alone stay inside H's bank range (their transients, and the heading they reach, are
-    left to the search: samples outside H do not count).
+    The steady wind as :data:`~lftgym.envs.uas_pair.UAS_BOUNDS`. The flight-path angle: the
+    trim FPA plus the pitch attitudes H allows about trim, ``theta_bounds - theta_trim`` (in a
+    steady climb or descent at the trim angle of attack, ``theta = alpha + gamma``). The turn
+    rate: that of a steady coordinated turn at the smaller of H's two bank-angle bounds,
+    ``psi_dot = g tan(phi) / V``. So the steady parts of a manoeuvre stay inside H's pitch and
+    bank ranges; their transients, and the heading a run reaches, are left to the search
+    (samples outside H do not count in the spread).
+
+    Parameters
+    ----------
+    envelope : Envelope
+        The envelope H (absolute EOM states and inputs).
+    trim : Trim
+        The operating point (:func:`lftgym.systems.uas.trim`).
     """
-    from lftgym.systems.uas.envelope import MAX_FPA_DEG
     bounds = envelope.bounds()
     phi = min(abs(b) for b in bounds["phi"]) if "phi" in bounds else np.pi / 4
-    rate = GRAVITY * np.tan(phi) / airspeed
-    fpa = np.deg2rad(MAX_FPA_DEG)
-    return {**{n: UAS_BOUNDS[n] for n in ("wind_n", "wind_e", "wind_d")}, "fpa": (-fpa, fpa),
-            "turn_rate": (-rate, rate)}
+    rate = GRAVITY * np.tan(phi) / trim.airspeed
+    gamma0, theta0 = float(trim.flight_path_angle), float(trim.x[7])
+    lo, hi = bounds.get("theta", (theta0 - np.pi / 18, theta0 + np.pi / 18))
+    return {**{n: UAS_BOUNDS[n] for n in ("wind_n", "wind_e", "wind_d")},
+            "fpa": (gamma0 + lo - theta0, gamma0 + hi - theta0), "turn_rate": (-rate, rate)}
+
+
+#: states negated in the lateral mirror image of a run (body y axis reversed)
+LATERAL_STATES = ("p", "r", "v", "phi", "psi", "pe")
 
 
 class Coverage(FalsificationEnv):
@@ -88,11 +100,13 @@ class Coverage(FalsificationEnv):
       their default box is ``initial_fraction`` (0.25) of the envelope about trim.
     - ``signals``: mapping name -> (lower, upper) replacing the default boxes (names
       ``x0_<state>``, ``wind_n``, ``wind_e``, ``wind_d``, ``fpa``, ``turn_rate`` or ``heading``);
-      a signal left out is not searched and held at 0 (trim). Default boxes: the steady wind of
-      :data:`~lftgym.envs.uas_pair.UAS_BOUNDS`, the FPA within +-``MAX_FPA_DEG`` (the flights
-      the default envelope was derived from) and the turn rate of a coordinated turn at the
-      envelope's bank-angle bound, ``+- g tan(min |phi bound|) / airspeed``
-      (:func:`coverage_bounds`).
+      a signal left out is not searched and held at 0 (trim). Default boxes from H
+      (:func:`coverage_bounds`): the steady wind of :data:`~lftgym.envs.uas_pair.UAS_BOUNDS`, the
+      FPA of H's pitch range about trim, the turn rate of a coordinated turn at H's bank bound.
+    - ``mirror`` (False): fly the lateral mirror image of the searched manoeuvre: initial
+      deviations of :data:`LATERAL_STATES`, the east wind and the turn rate (or heading) negated.
+      The airframe is laterally symmetric up to the propeller, so the mirror image of a run that
+      spreads to one side spreads about as far to the other.
     - ``noise_seed`` (0).
     """
 
@@ -100,7 +114,7 @@ class Coverage(FalsificationEnv):
                  dt: float = 0.02, turbulence="light", envelope=None,
                  initial_states: Sequence[str] = DEFAULT_INITIAL_STATES, initial_fraction: float = 0.25,
                  signals: Mapping[str, Sequence[float]] | None = None, points: int = 1,
-                 interpolation: str = "linear", noise_seed: int | None = 0) -> None:
+                 interpolation: str = "linear", mirror: bool = False, noise_seed: int | None = 0) -> None:
         from lftgym.systems.uas.closed_loop import ClosedLoop
         from lftgym.systems.uas.eom import STATE_NAMES
         self.loop = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence)
@@ -122,7 +136,9 @@ class Coverage(FalsificationEnv):
                 defaults[f"x0_{name}"] = (initial_fraction * (lo - trim[i]), initial_fraction * (hi - trim[i]))
             else:
                 defaults[f"x0_{name}"] = (-initial_fraction, initial_fraction)
-        defaults.update(coverage_bounds(self.envelope, airspeed))
+        defaults.update(coverage_bounds(self.envelope, self.loop.trim))
+        self.mirror = bool(mirror)
+        self._lateral = [STATE_NAMES.index(n) for n in LATERAL_STATES]
         allowed = tuple(f"x0_{s}" for s in STATE_NAMES) + UAS_SIGNALS + ("turn_rate",)
         constants = tuple(n for n in allowed if n.startswith("x0_")) + ("wind_n", "wind_e", "wind_d")
         chosen = defaults if signals is None else dict(signals)
@@ -167,11 +183,15 @@ class Coverage(FalsificationEnv):
             x0 = np.zeros((batch, 12))
             for j, i in self._x0_cols:
                 x0[:, i] = values[:, 0, j]
+            if self.mirror:
+                x0[:, self._lateral] *= -1.0
             state = self.loop.initial_state(batch, x0)
+        sign = -1.0 if self.mirror else 1.0
         wind = np.stack([self._signal(values, n)[:, 0] for n in ("wind_n", "wind_e", "wind_d")], axis=1)
-        heading = self._signal(values, "heading")
+        wind[:, 1] *= sign
+        heading = sign * self._signal(values, "heading")
         if "turn_rate" in self._signal_cols:       # heading(k) = heading(k-1) + dt * turn_rate(k)
-            heading = state.reference.heading[:, None] + self.loop.dt * np.cumsum(
+            heading = state.reference.heading[:, None] + sign * self.loop.dt * np.cumsum(
                 self._signal(values, "turn_rate"), axis=1)
         start = segment * self.segment_steps
         state, seg = uas_advance(self.loop, state, start, steps, fpa=self._signal(values, "fpa"),

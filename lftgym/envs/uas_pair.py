@@ -43,7 +43,7 @@ def edge_amplitudes(loop, envelope, *, n_freq: int = 400) -> np.ndarray:
     (:meth:`ClosedLoop.linear_closed_loop`, with ``u_bar`` from the interconnection) to the
     nearer of its bounds: ``b_i = min_j room_j / max_w |G_ji(e^{jw})|`` on a grid of ``n_freq``
     frequencies (log-spaced from 1e-4 rad/sample to pi, and 0). The default search box is
-    ``|d_i| <= b_i``: wide enough to reach the edge of H in every channel, no wider than needed.
+    :meth:`UASPair.box` scales these by ``1 / sqrt(k)`` for ``k`` searched channels.
     """
     cl, ic = loop.linear_closed_loop(), loop.linear_interconnection()
     n = cl.A.shape[0]
@@ -141,7 +141,7 @@ class UASPair(ErrorPair):
 
     The output is ``x_bar`` (12) and ``d`` (18 channels, normalised; names
     :attr:`ClosedLoop.disturbance_names`) is the searched signal itself; channels not searched
-    are 0; the default box of each channel is :func:`edge_amplitudes`. Scenario:
+    are 0; the default box is :meth:`box` (from :func:`edge_amplitudes`). Scenario:
     straight-and-level flight at trim. A sample is valid while the reference's
     envelope variables lie in ``envelope`` and, with ``scheduling_bounds``, the model's
     scheduling lies in them; both loops finite.
@@ -210,13 +210,25 @@ class UASPair(ErrorPair):
         self.dt = self.reference.dt
         self.signal_names = self.reference.disturbance_names
         self.edge = edge_amplitudes(self.reference, self.envelope)
-        self.default_bounds = {n: (-b, b) for n, b in zip(self.signal_names, self.edge)}
+        self.default_bounds = self.box(self.signal_names)
         self.initial_values = dict.fromkeys(self.signal_names, 0.0)     # d ramps up from 0 (trim)
         self.default_interpolation = "linear"
         self._trim_fpa = float(self.reference.trim.flight_path_angle)
         self._states = self._cols < 12
         self._half = np.maximum(0.5 * self.envelope.width, 1e-12)
         self.obs_dim = (1 if self.model is None else 2) * int(self._states.sum())
+
+    def box(self, names) -> dict[str, tuple[float, float]]:
+        """The default search box of the channels ``names``: ``|d_i| <= edge_i / sqrt(k)``.
+
+        With ``k`` channels searched, a uniformly random input in the box has, to first order, a
+        response of about the size of the edge of H (the channels' contributions add in
+        quadrature), and inputs aligned on a few channels reach it.
+        """
+        names = list(names)
+        scale = 1.0 / np.sqrt(len(names))
+        return {n: (-scale * self.edge[self.signal_names.index(n)], scale * self.edge[self.signal_names.index(n)])
+                for n in names}
 
     def initial(self, batch):
         state = {"ref": self.reference.initial_state(batch)}

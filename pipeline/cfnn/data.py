@@ -23,12 +23,15 @@ class ReductionData:
         ``W1 w`` for each sample, eq. (10).
     train, val : int arrays
         Row indices of the training and validation samples.
+    split : str
+        ``"runs"`` (whole trajectories held out) or ``"samples"``.
     """
 
     z: np.ndarray
     rho: np.ndarray
     train: np.ndarray
     val: np.ndarray
+    split: str = "samples"
 
 
 def check_reduction_inputs(lpv: PolyLPV, W1, m: int) -> np.ndarray:
@@ -47,7 +50,7 @@ def check_reduction_inputs(lpv: PolyLPV, W1, m: int) -> np.ndarray:
 
 
 def prepare_data(lpv: PolyLPV, W1, data, *, m: int, val_fraction: float, min_train: int,
-                 seed: int | None) -> ReductionData:
+                 seed: int | None, groups=None) -> ReductionData:
     """Check and split the data set for a reduction to ``m`` parameters.
 
     Parameters
@@ -68,11 +71,24 @@ def prepare_data(lpv: PolyLPV, W1, data, *, m: int, val_fraction: float, min_tra
         Least number of training samples (e.g. one minibatch).
     seed : int or None
         Seed of the random split.
+    groups : int array (N,), optional
+        The run each sample of a flat ``data`` (N, n + nu) belongs to (runs of any lengths). With
+        at least two runs, whole runs are held out: in a random order, runs are moved to the
+        validation set until it holds ``val_fraction`` of the samples (at least one run, and
+        one run is always left for training).
     """
     W1 = check_reduction_inputs(lpv, W1, m)
     z = as_finite_array(data, "data (samples of z_bar = [x_bar; u_bar])", last_dim=W1.shape[1])
     if not 0.0 < float(val_fraction) < 1.0:
         raise ConfigError(f"val_fraction must lie in (0, 1), got {val_fraction}")
+    if groups is not None:
+        labels = np.asarray(groups).reshape(-1)
+        if z.ndim != 2 or labels.shape != (z.shape[0],):
+            raise ShapeError(f"groups must give one run label per sample of data (N, n + nu), got "
+                             f"{labels.shape} labels for data of shape {z.shape}")
+        runs = np.unique(labels)
+        if runs.size >= 2:
+            return _split_runs(z, z @ W1.T, labels, runs, float(val_fraction), min_train, seed)
     groups, per_group = (z.shape[0], z.shape[1]) if z.ndim == 3 and z.shape[0] >= 2 else (None, 1)
     z = z.reshape(-1, W1.shape[1])
     units = groups if groups is not None else z.shape[0]
@@ -87,7 +103,25 @@ def prepare_data(lpv: PolyLPV, W1, data, *, m: int, val_fraction: float, min_tra
     if groups is not None:                          # trajectory indices -> sample indices
         steps = np.arange(per_group)
         val, train = (val[:, None] * per_group + steps).ravel(), (train[:, None] * per_group + steps).ravel()
-    return ReductionData(z, z @ W1.T, train, val)
+    return ReductionData(z, z @ W1.T, train, val, "samples" if groups is None else "runs")
+
+
+def _split_runs(z: np.ndarray, rho: np.ndarray, labels: np.ndarray, runs: np.ndarray, val_fraction: float,
+                min_train: int, seed: int | None) -> ReductionData:
+    """Hold out whole runs (see :func:`prepare_data`'s ``groups``)."""
+    if not 0.0 < val_fraction < 1.0:
+        raise ConfigError(f"val_fraction must lie in (0, 1), got {val_fraction}")
+    order = np.random.default_rng(seed).permutation(runs)
+    sizes = np.array([np.count_nonzero(labels == r) for r in order])
+    n_val = int(np.searchsorted(np.cumsum(sizes), val_fraction * labels.size)) + 1
+    n_val = min(max(1, n_val), runs.size - 1)
+    held = np.isin(labels, order[:n_val])
+    val, train = np.flatnonzero(held), np.flatnonzero(~held)
+    if train.size < min_train:
+        raise ShapeError(f"the data set has {labels.size} samples, {train.size} for training after holding "
+                         f"out {n_val} of {runs.size} runs for validation: fewer than {min_train} (one "
+                         f"minibatch); pass more runs or a smaller batch_size")
+    return ReductionData(z, rho, train, val, "runs")
 
 
 def principal_axes(rho: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:

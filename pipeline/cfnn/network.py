@@ -18,6 +18,15 @@ class CascadeNet(nn.Module):
     ``rho_hat = W mu + b`` (eq. (12)). The output is ``[w; rho_hat]``, the input concatenated
     with the decoder's output (the cascade connection).
 
+    Exact at trim (``trim_exact``, the default): the encoder is eq. (11) less its value at the
+    operating point, ``mu = eta(rho) - eta(0)``, and the decoder (12) has no bias, ``b = 0``. So
+    the operating point (``w = 0``, ``rho = 0``) maps to ``mu = 0`` and back to ``rho_hat = 0``
+    exactly (``x - x = 0`` in floating point), and the reduced system ``M_hat(mu) = M(rho_hat)``
+    of eq. (9) equals ``M(0)``, the linearisation ``[A_d B_d; C_d D_d]`` (eq. (4)), at trim by
+    construction. The maps are those of eqs. (11)-(12) with ``b = -W eta(0)``: the decoder
+    constrained to ``rho_hat(mu(0)) = 0``, and mu shifted so that trim is the nominal point of the
+    reduced LFT (mu = 0).
+
     Parameters
     ----------
     W1 : array, shape (l, n + nu)
@@ -30,12 +39,15 @@ class CascadeNet(nn.Module):
         Width of the encoder layers between the fixed layer and ``mu`` (used when ``n_e > 2``).
     shift, scale : array, shape (l,)
         Fixed standardisation of rho (zero and one when omitted).
+    trim_exact : bool
+        Encoder shifted by its value at trim and decoder without bias (see above); False: eqs.
+        (11)-(12) as they stand.
     dtype : torch.dtype
         Floating type of all weights.
     """
 
     def __init__(self, W1, m: int, *, n_encoder: int = 2, hidden: int = 32, shift=None, scale=None,
-                 dtype: torch.dtype = torch.float64) -> None:
+                 trim_exact: bool = True, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
         W1 = np.asarray(W1, dtype=float)
         if W1.ndim != 2:
@@ -56,9 +68,10 @@ class CascadeNet(nn.Module):
             raise ShapeError(f"shift and scale must have shape ({l},), scale positive")
         self.register_buffer("shift", torch.as_tensor(shift, dtype=dtype))
         self.register_buffer("scale", torch.as_tensor(scale, dtype=dtype))
+        self.trim_exact = bool(trim_exact)
         widths = [l] + [int(hidden)] * (int(n_encoder) - 2) + [self.m]
         self.encoder = nn.ModuleList(nn.Linear(a, b, dtype=dtype) for a, b in zip(widths, widths[1:]))
-        self.decoder = nn.Linear(self.m, l, dtype=dtype)
+        self.decoder = nn.Linear(self.m, l, bias=not self.trim_exact, dtype=dtype)
 
     def rho(self, w: torch.Tensor) -> torch.Tensor:
         """First layer, eq. (10): ``rho = W1 w``."""
@@ -73,10 +86,13 @@ class CascadeNet(nn.Module):
         return self.encode_standardized(self.standardize(rho))
 
     def encode_standardized(self, c: torch.Tensor) -> torch.Tensor:
-        """The trainable encoder layers, eq. (11), from standardised rho."""
+        """The trainable encoder layers, eq. (11), from standardised rho (less their value at trim
+        when ``trim_exact``)."""
+        if self.trim_exact:
+            c = torch.cat([c, self.standardize(torch.zeros_like(c[:1]))], dim=0)
         for layer in self.encoder:
             c = torch.tanh(layer(c))
-        return c
+        return c[:-1] - c[-1:] if self.trim_exact else c
 
     def decode(self, mu: torch.Tensor) -> torch.Tensor:
         """``rho_hat = W mu + b``, eq. (12)."""
@@ -91,12 +107,17 @@ class CascadeNet(nn.Module):
         return [layer.weight for layer in [*self.encoder, self.decoder]]
 
     def biases(self) -> list[nn.Parameter]:
-        """The trainable biases (not regularised)."""
-        return [layer.bias for layer in [*self.encoder, self.decoder]]
+        """The trainable biases (not regularised; the decoder has none when ``trim_exact``)."""
+        return [layer.bias for layer in [*self.encoder, self.decoder] if layer.bias is not None]
 
     def weight_norm2(self) -> torch.Tensor:
         """Sum of the squared Frobenius norms of the trainable weights (biases excluded), eq. (13)."""
         return sum((w ** 2).sum() for w in self.weights())
+
+    def decoder_bias(self) -> np.ndarray:
+        """The decoder bias ``b`` of eq. (12) as a numpy array (zeros when ``trim_exact``)."""
+        bias = self.decoder.bias
+        return np.zeros(self.n_params) if bias is None else bias.detach().numpy().copy()
 
     def numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Encoder weights and biases as numpy arrays, in order."""

@@ -43,11 +43,14 @@ class PCAReduction:
     def __init__(self, *, m: int, val_fraction: float = 0.2, seed: int | None = 0) -> None:
         self.m, self.val_fraction, self.seed = m, val_fraction, seed
 
-    def fit(self, lpv: PolyLPV, W1, data) -> PCAReduction:
-        """Fit the principal directions on the training samples and evaluate both losses."""
+    def fit(self, lpv: PolyLPV, W1, data, *, groups=None) -> PCAReduction:
+        """Fit the principal directions on the training samples and evaluate both losses.
+
+        ``groups`` (the run of each sample) holds out whole runs, as :meth:`CFNN.fit`.
+        """
         start = time.perf_counter()
         d = prepare_data(lpv, W1, data, m=self.m, val_fraction=self.val_fraction, min_train=self.m + 1,
-                         seed=self.seed)
+                         seed=self.seed, groups=groups)
         self.mean_, self.V_ = principal_axes(d.rho[d.train], self.m)
         self.lpv_ = lpv
         self.encoder_ = Encoder(W1, [(self.V_.T, np.zeros(self.m))], shift=self.mean_,

@@ -21,7 +21,10 @@ class Encoder:
     """``mu = eta(W1 z_bar)`` in numpy over any leading batch shape (for quasi-LPV simulation).
 
     ``c = (W1 z - shift) / scale``, then ``c = g(W_k c + b_k)`` for each layer, with ``g`` tanh
-    (the CFNN, eq. (11)) or the identity (the linear PCA encoder).
+    (the CFNN, eq. (11)) or the identity (the linear PCA encoder). With ``trim_exact`` the value
+    of these layers at the operating point (``rho = 0``) is subtracted, ``mu = eta(rho) - eta(0)``
+    (the CFNN's trim-exact encoder, :class:`~pipeline.cfnn.network.CascadeNet`), so ``mu = 0``
+    exactly at trim.
 
     Parameters
     ----------
@@ -34,10 +37,12 @@ class Encoder:
     activation : {'tanh', 'linear'}
     nx : int, optional
         Number of states (the first ``nx`` entries of z_bar); needed by :meth:`from_state`.
+    trim_exact : bool
+        Subtract the layers' value at ``rho = 0``.
     """
 
     def __init__(self, W1, layers: Sequence[tuple[np.ndarray, np.ndarray]], *, shift, scale,
-                 activation: str = "tanh", nx: int | None = None) -> None:
+                 activation: str = "tanh", nx: int | None = None, trim_exact: bool = False) -> None:
         if activation not in ("tanh", "linear"):
             raise ConfigError(f"activation must be 'tanh' or 'linear', got {activation!r}")
         self.W1 = as_finite_array(W1, "W1", ndim=2)
@@ -47,6 +52,7 @@ class Encoder:
         self.scale = as_finite_array(scale, "scale", ndim=1)
         self.activation = activation
         self.nx = None if nx is None else int(nx)
+        self.trim_exact = bool(trim_exact)
         self.m = self.layers[-1][0].shape[0]
 
     @property
@@ -63,13 +69,18 @@ class Encoder:
         return z_bar @ self.W1.T
 
     def from_rho(self, rho) -> np.ndarray:
-        """``mu = eta(rho)``, eq. (11)."""
-        c = (np.asarray(rho, dtype=float) - self.shift) / self.scale
+        """``mu = eta(rho)``, eq. (11) (``eta(rho) - eta(0)`` with ``trim_exact``)."""
+        rho = np.asarray(rho, dtype=float)
+        c = (rho.reshape(-1, rho.shape[-1]) - self.shift) / self.scale
+        if self.trim_exact:                  # the value at trim, in the same products as the samples
+            c = np.concatenate([c, (np.zeros((1, rho.shape[-1])) - self.shift) / self.scale])
         for weight, bias in self.layers:
             c = c @ weight.T + bias
             if self.activation == "tanh":
                 c = np.tanh(c)
-        return c
+        if self.trim_exact:
+            c = c[:-1] - c[-1:]
+        return c.reshape(*rho.shape[:-1], self.m)
 
     def __call__(self, z_bar) -> np.ndarray:
         """``mu`` of shape ``(..., m)`` from ``z_bar`` of shape ``(..., n + nu)``."""

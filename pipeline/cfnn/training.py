@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import logging
 import time
 
 import numpy as np
@@ -19,6 +20,8 @@ from pipeline.cfnn.torch_lpv import TorchPolyLPV
 
 #: With init="pca", the largest |mu| at the start is 1 / PCA_INIT_MARGIN (tanh linear to 0.3 %).
 PCA_INIT_MARGIN = 10.0
+
+log = logging.getLogger("lftgym.pipeline.cfnn")
 
 
 @contextlib.contextmanager
@@ -56,7 +59,14 @@ class CFNN:
     ``mean_i ||(M(rho_i) - M(rho_hat_i)) w_i||^2 + sigma_bar * sum_k ||W_k||_F^2``, with Adam on
     minibatches, the learning rate halved when the validation loss stalls for ``patience // 4``
     epochs, and early stopping on the validation loss (the best epoch's weights are kept, the
-    initial network counting as epoch 0).
+    initial network counting as epoch 0). With ``groups`` the validation samples are whole
+    held-out runs (flights the network has not seen). Each epoch logs a progress line (logger
+    ``lftgym.pipeline.cfnn``, INFO).
+
+    By default (``trim_exact``) the network is exact at trim: ``mu = eta(rho) - eta(0)`` and the
+    decoder has no bias, so ``rho_hat = 0`` at the operating point and the reduced system
+    ``M_hat(mu) = M(W mu)`` (eq. (9)) equals the linearisation ``M(0) = [A_d B_d; C_d D_d]`` at
+    ``mu = 0``, the value of mu at trim (:class:`~pipeline.cfnn.network.CascadeNet`).
 
     Parameters
     ----------
@@ -82,6 +92,8 @@ class CFNN:
         default initialisation.
     max_seconds : float or None
         Wall-clock budget; training stops after the epoch that exceeds it.
+    trim_exact : bool
+        Exact at trim (above); False: eqs. (11)-(12) unconstrained.
     n_threads : int
         torch threads during the fit.
     seed : int or None
@@ -103,6 +115,11 @@ class CFNN:
         Per epoch: ``epoch``, ``train_loss`` (mean minibatch data loss; at epoch 0, the
         initial network's loss on all training samples), ``val_loss``.
     best_epoch_, seconds_ : int, float
+    stopped_ : str
+        What ended the training: ``"early"`` (``patience`` epochs without a better validation
+        loss), ``"epochs"`` (``max_epochs`` reached) or ``"time"`` (``max_seconds`` exceeded).
+    split_ : str
+        ``"runs"`` (whole runs held out for validation) or ``"samples"``.
 
     References
     ----------
@@ -112,11 +129,12 @@ class CFNN:
     def __init__(self, *, m: int, n_encoder: int = 2, hidden: int = 32, sigma_bar: float = 1e-6,
                  batch_size: int = 128, lr: float = 1e-3, max_epochs: int = 200, patience: int = 20,
                  val_fraction: float = 0.2, init: str = "pca", max_seconds: float | None = None,
-                 n_threads: int = 1, seed: int | None = 0) -> None:
+                 trim_exact: bool = True, n_threads: int = 1, seed: int | None = 0) -> None:
         self.m, self.n_encoder, self.hidden = m, n_encoder, hidden
         self.sigma_bar, self.batch_size, self.lr = sigma_bar, batch_size, lr
         self.max_epochs, self.patience, self.val_fraction = max_epochs, patience, val_fraction
         self.init, self.max_seconds, self.n_threads, self.seed = init, max_seconds, n_threads, seed
+        self.trim_exact = trim_exact
 
     def _check_settings(self) -> None:
         if self.init not in ("pca", "random"):
@@ -134,23 +152,26 @@ class CFNN:
         shift, scale = rho.mean(axis=0), rho.std(axis=0)
         scale = np.where(scale > 0, scale, 1.0)
         net = CascadeNet(W1, self.m, n_encoder=self.n_encoder, hidden=self.hidden, shift=shift,
-                         scale=scale)
+                         scale=scale, trim_exact=self.trim_exact)
         if self.init == "pca":
             mean, V = principal_axes(rho, self.m)
             # mu starts at PCA's coordinates divided by PCA_INIT_MARGIN times their largest
             # magnitude, where tanh is nearly linear: the initial loss is about PCA's loss.
             # (One common gain for all directions, which keeps small-variance directions further
             # from saturation, gave worse validation losses on the UAS study at m = 5..2.)
+            # Trim-exact, mu is shifted by its value at rho = 0 and the decoder has no bias: it
+            # starts at the projection V V^T rho (PCA's directions, through the operating point).
             gain = PCA_INIT_MARGIN * np.abs((rho - mean) @ V).max(axis=0)
             gain = np.where(gain > 0, gain, 1.0)
             with torch.no_grad():
                 net.encoder[0].weight.copy_(torch.as_tensor((V * scale[:, None]).T / gain[:, None]))
                 net.encoder[0].bias.copy_(torch.as_tensor(V.T @ (shift - mean) / gain))
                 net.decoder.weight.copy_(torch.as_tensor(V * gain))
-                net.decoder.bias.copy_(torch.as_tensor(mean))
+                if net.decoder.bias is not None:
+                    net.decoder.bias.copy_(torch.as_tensor(mean))
         return net
 
-    def fit(self, lpv: PolyLPV, W1, data) -> CFNN:
+    def fit(self, lpv: PolyLPV, W1, data, *, groups=None) -> CFNN:
         """Train on samples of z_bar (eq. (13)).
 
         Parameters
@@ -161,11 +182,14 @@ class CFNN:
             Fixed first layer, ``rho = W1 z_bar`` (eq. (10)).
         data : array, shape (N, n + nu) or (batch, K, n + nu)
             Samples of ``z_bar = [x_bar; u_bar]`` (e.g. closed-loop trajectories).
+        groups : int array (N,), optional
+            The run of each sample of a flat ``data``: whole runs are held out for validation
+            (:func:`~pipeline.cfnn.data.prepare_data`).
         """
         self._check_settings()
         start = time.perf_counter()
         d = prepare_data(lpv, W1, data, m=self.m, val_fraction=self.val_fraction,
-                         min_train=int(self.batch_size), seed=self.seed)
+                         min_train=int(self.batch_size), seed=self.seed, groups=groups)
         W1 = np.asarray(W1, dtype=float)
         torch_lpv = TorchPolyLPV(lpv)
         with _deterministic_torch(int(self.n_threads)):
@@ -185,6 +209,7 @@ class CFNN:
             history = [{"epoch": 0, "train_loss": self._loss(net, torch_lpv, rho_t, z_t), "val_loss": best}]
             best_state, best_epoch, stall = copy.deepcopy(net.state_dict()), 0, 0
             n, bs = rho_t.shape[0], int(self.batch_size)
+            stopped = "epochs"
             for epoch in range(1, int(self.max_epochs) + 1):
                 order = torch.randperm(n, generator=gen)
                 total = 0.0
@@ -204,8 +229,15 @@ class CFNN:
                     best, best_state, best_epoch, stall = val, copy.deepcopy(net.state_dict()), epoch, 0
                 else:
                     stall += 1
-                over_time = self.max_seconds is not None and time.perf_counter() - start > self.max_seconds
-                if stall >= int(self.patience) or over_time:
+                elapsed = time.perf_counter() - start
+                log.info("cfnn m=%d epoch %d/%d: train %.4g, val %.4g (best %.4g at epoch %d), lr %.2g, %.1f s",
+                         self.m, epoch, int(self.max_epochs), history[-1]["train_loss"], val, best, best_epoch,
+                         opt.param_groups[0]["lr"], elapsed)
+                if stall >= int(self.patience):
+                    stopped = "early"
+                    break
+                if self.max_seconds is not None and elapsed > self.max_seconds:
+                    stopped = "time"
                     break
             net.load_state_dict(best_state)
             self.train_loss_ = self._loss(net, torch_lpv, rho_t, z_t)
@@ -213,10 +245,11 @@ class CFNN:
             with torch.no_grad():
                 self.objective_ = self.train_loss_ + self.sigma_bar * float(net.weight_norm2())
         self.network_, self.lpv_, self.history_, self.best_epoch_ = net, lpv, history, best_epoch
+        self.stopped_, self.split_ = stopped, d.split
         self.encoder_ = Encoder(W1, net.numpy_layers(), shift=net.shift.numpy(), scale=net.scale.numpy(),
-                                nx=lpv.nx)
+                                nx=lpv.nx, trim_exact=net.trim_exact)
         self.W_ = net.decoder.weight.detach().numpy().copy()
-        self.b_ = net.decoder.bias.detach().numpy().copy()
+        self.b_ = net.decoder_bias()
         self.seconds_ = time.perf_counter() - start
         return self
 
