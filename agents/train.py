@@ -20,13 +20,18 @@ from __future__ import annotations
 
 import argparse
 import csv
+import inspect
 import json
 import math
+import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 from agents._cli import add_env_arguments, env_from_args, run_cli
+from lftgym._cli import run_command, writable_folder
+from lftgym.errors import ConfigError
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -48,6 +53,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--episodes / --timesteps must be at least 1")
     if args.rollouts < 1:
         parser.error("--rollouts must be at least 1")
+    for option, text in (("--algo-kwargs", args.algo_kwargs), ("--env-kwargs", args.env_kwargs)):
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as exc:
+            parser.error(f"{option} is not valid JSON ({exc.msg} at character {exc.pos}): {text}")
+        if not isinstance(value, dict):
+            parser.error(f"{option} must be a JSON object such as '{{\"n_steps\": 64}}', got {text}")
     return args
 
 
@@ -58,22 +70,39 @@ def learning_curve(result) -> tuple[np.ndarray, np.ndarray]:
 
 
 def main(argv=None) -> int:
+    """Train, roll out and save (see the module docstring); returns the exit status.
+
+    The output folder is checked before training; a mistake in the arguments ends with one
+    ``error:`` line, Ctrl-C with one ``interrupted:`` line.
+    """
     args = parse_args(argv)
+    return run_command(lambda: _train(args), interrupted=f"nothing was saved in {args.out} (the model "
+                       "and its results are written after the rollouts)")
+
+
+def _train(args: argparse.Namespace) -> int:
+    out = writable_folder(args.out)
     import torch
 
     torch.set_num_threads(1)
     from agents.base import env_dims
-    from agents.rl import RLAgent
+    from agents.rl import RLAgent, algorithm_class
 
+    algo_kwargs = json.loads(args.algo_kwargs)
+    cls = algorithm_class(args.algo)
+    known = {p for p in inspect.signature(cls.__init__).parameters
+             if not p.startswith("_")} - {"self", "policy", "env"}
+    unknown = sorted(set(algo_kwargs) - known)
+    if unknown:
+        raise ConfigError(f"--algo-kwargs: {cls.__name__} takes no {', '.join(map(repr, unknown))}; "
+                          f"it takes {', '.join(sorted(known))}")
     env, env_kwargs = env_from_args(args)
     n_segments = env_dims(env)[1]
     episodes = args.episodes if args.episodes is not None else math.ceil(args.timesteps / n_segments)
-    agent = RLAgent(algo=args.algo, train_episodes=episodes,
-                    algo_kwargs=json.loads(args.algo_kwargs))
-    result = agent.run(env, episodes + args.rollouts, seed=args.seed)
+    agent = RLAgent(algo=args.algo, train_episodes=episodes, algo_kwargs=algo_kwargs)
+    with _EpisodeProgress(env, episodes, f"training {args.algo} on {args.env}") as counted:
+        result = agent.run(counted, episodes + args.rollouts, seed=args.seed)
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     agent.model_.save(out / "model.zip")
     config = {"env": args.env, "env_kwargs": env_kwargs, "algo": args.algo, "episodes": episodes,
               "timesteps": episodes * n_segments, "rollouts": args.rollouts, "seed": args.seed,
@@ -90,6 +119,31 @@ def main(argv=None) -> int:
     print(f"trained {args.algo} for {episodes} episodes: best training objective {best[-1]:.6g}, "
           f"best of {args.rollouts} rollouts {rollout_best:.6g}; saved to {out}/")
     return 0
+
+
+class _EpisodeProgress(gym.Wrapper):
+    """A progress bar (tqdm, on stderr) over the training episodes that end in ``step``.
+
+    The rollouts after training run batched on the unwrapped env and are not counted.
+    """
+
+    def __init__(self, env: gym.Env, total: int, description: str) -> None:
+        super().__init__(env)
+        from tqdm import tqdm
+        self.bar = tqdm(total=total, desc=description, unit="episode", file=sys.stderr, mininterval=1.0,
+                        leave=False)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if (terminated or truncated) and self.bar.n < self.bar.total:
+            self.bar.update(1)
+        return obs, reward, terminated, truncated, info
+
+    def __enter__(self) -> _EpisodeProgress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
 
 
 def _plot(obj: np.ndarray, best: np.ndarray, path: Path, title: str) -> None:

@@ -356,9 +356,9 @@ def validate(config: StudyConfig) -> None:
         raise ConfigError(f"error_gain.horizon_s ({eg.horizon_s:g} s) is shorter than one segment "
                           f"(error_gain.segment_s = {eg.segment_s:g} s); lengthen the horizon or shorten "
                           "the segments")
-    bad = [p for p in eg.pairs if p not in ("iqc", "eom")]
-    if bad or not eg.pairs:
-        raise ConfigError(f"error_gain.pairs must name one or both of 'iqc', 'eom', got {eg.pairs!r}")
+    if "iqc" not in eg.pairs or any(p not in ("iqc", "eom") for p in eg.pairs):
+        raise ConfigError(f"error_gain.pairs must be ['iqc'] or ['iqc', 'eom'] (the IQC analysis uses the "
+                          f"iqc pair's bound), got {eg.pairs!r}")
     _within(config, "iqc.eps", 0.0, math.inf, open_low=True, open_high=True)
     _within(config, "iqc.pole", -1.0, 1.0, open_low=True, open_high=True)
     for key, values, low in (("cfnn.ms", config.cfnn.ms, 1), ("iqc.ms", config.iqc.ms, 0),

@@ -208,6 +208,7 @@ def test_analysis_past_its_time_limit_is_stopped_and_recorded(quick_run, tmp_pat
     ({"error_gain": {"horizon_s": 4.0, "segment_s": 5.0}}, "shorter than one segment"),
     ({"error_gain": {"horizon_s": -1.0}}, "error_gain.horizon_s must lie in"),
     ({"error_gain": {"pairs": ["iqc", "full"]}}, "error_gain.pairs"),
+    ({"error_gain": {"pairs": ["eom"]}}, "uses the iqc pair"),
 ])
 def test_error_gain_settings_are_checked_before_any_stage(overrides, message):
     with pytest.raises(ConfigError, match=message):

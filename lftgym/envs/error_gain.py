@@ -94,19 +94,23 @@ class ErrorGain(FalsificationEnv):
 
     - ``pair``: see above; further keyword arguments go to the pair (``reference``, ``model``,
       ``system``, ``scheduling``, ``dt``, ``substeps``, ``airspeed``, ``turbulence``, ...).
-    - ``n_segments`` (10), ``segment_steps`` (25): decision steps and samples per step (the
-      pipeline's UAS default is 12 segments of 5 s: a 60 s horizon, five times the linear loop's
-      slowest time constant).
+    - ``n_segments``, ``segment_steps``: decision steps and samples per step; default the pair's
+      ``default_segmentation`` (UAS: 12 segments of 5 s, a 60 s horizon, more than five times the
+      linear loop's slowest time constant of 10 s; other pairs: 10 of 25 samples).
     - ``signals``: mapping name -> (lower, upper) of the searched signals (default: the pair's).
     - ``points`` (1), ``interpolation`` ("hold" or "linear"; default: "linear" for the UAS,
       "hold" otherwise): the parametrisation per segment.
     - ``noise_seed`` (0): seed of the unsearched randomness (``reset(seed=...)`` replaces it).
     """
 
-    def __init__(self, *, pair: str | ErrorPair = "uas", n_segments: int = 10, segment_steps: int = 25,
+    def __init__(self, *, pair: str | ErrorPair = "uas", n_segments: int | None = None,
+                 segment_steps: int | None = None,
                  signals: Mapping[str, Sequence[float]] | None = None, points: int = 1,
                  interpolation: str | None = None, noise_seed: int | None = 0, **pair_kwargs) -> None:
         self.pair = make_pair(pair, **pair_kwargs)
+        default_segments, default_steps = getattr(self.pair, "default_segmentation", (10, 25))
+        n_segments = default_segments if n_segments is None else n_segments
+        segment_steps = default_steps if segment_steps is None else segment_steps
         bounds = dict(self.pair.default_bounds if signals is None else signals)
         signal_set = SignalSet.from_bounds(bounds, allowed=self.pair.signal_names,
                                            initial=self.pair.initial_values,

@@ -213,6 +213,8 @@ class UASPair(ErrorPair):
         self.default_bounds = self.box(self.signal_names)
         self.initial_values = dict.fromkeys(self.signal_names, 0.0)     # d ramps up from 0 (trim)
         self.default_interpolation = "linear"
+        #: 12 segments of 5 s: 60 s, more than five times the linear loop's slowest time constant
+        self.default_segmentation = (12, int(round(5.0 / self.dt)))
         self._trim_fpa = float(self.reference.trim.flight_path_angle)
         self._states = self._cols < 12
         self._half = np.maximum(0.5 * self.envelope.width, 1e-12)

@@ -99,16 +99,41 @@ def uas_flights(*, n_flights: int, duration: float, seed: int = 0) -> tuple[np.n
     return z, {"flights": int(n_flights), "kept": int(z.shape[0]), "seconds": time.perf_counter() - start}
 
 
-def uas_case(*, n_flights: int, duration: float, pnlss_samples: int = 2000, seed: int = 0) -> Case:
-    """The UAS EOM case: PNLSS (degree 3), LPV with v first, flights for the data set."""
+def uas_case(*, n_flights: int, duration: float, pnlss_samples: int = 2000, seed: int = 0,
+             ms: Sequence[int] | None = None, log: Callable[[str], None] | None = None) -> Case:
+    """The UAS EOM case: PNLSS (degree 3), LPV with v first, flights for the data set.
+
+    ``ms`` (reduced sizes to be trained) are checked against l once the LPV model is known,
+    before the flights; ``log`` receives a line as each step of the set-up starts.
+
+    Raises
+    ------
+    ConfigError
+        If a size in ``ms`` is not in 1 .. l-1.
+    """
+    say = log or (lambda line: None)
     start = time.perf_counter()
     condition = trim(25.0)
+    say(f"set-up: PNLSS of the UAS EOM ({pnlss_samples} samples, degree 3) ...")
     pnlss = PNLSS(dt=0.02, degree=3, n_samples=pnlss_samples, seed=seed).fit(
         eom(), default_envelope(), condition.x, condition.u)
     factor = LPVFactorization(order=["u", "v", "w"]).fit(pnlss.model_)
-    z, _ = uas_flights(n_flights=n_flights, duration=duration, seed=seed)
+    check_sizes(ms, factor.lpv_.n_params)
+    say(f"set-up: LPV with l = {factor.lpv_.n_params} parameters {list(factor.lpv_.param_names)} after "
+        f"{time.perf_counter() - start:.1f} s; flying {n_flights} closed-loop flights of {duration:g} s ...")
+    z, info = uas_flights(n_flights=n_flights, duration=duration, seed=seed)
+    say(f"set-up: {info['kept']} of {n_flights} flights kept (the others diverged or left the envelope), "
+        f"{time.perf_counter() - start:.1f} s in all")
     return Case("uas-eom", factor.lpv_, factor.scheduling_matrix_, z, realize_lft(factor.lpv_).size,
                 time.perf_counter() - start)
+
+
+def check_sizes(ms: Sequence[int] | None, l: int) -> None:
+    """Raise :class:`ConfigError` unless every reduced size in ``ms`` lies in 1 .. l-1."""
+    bad = [m for m in ms or () if not 1 <= m < l]
+    if bad:
+        raise ConfigError(f"reduced sizes {bad} are out of range: m must lie in 1 .. l-1 = {l - 1} "
+                          f"(the LPV model has l = {l} parameters)")
 
 
 def run_study(case: Case, *, ms: Sequence[int] | None = None, realize: bool = True,
@@ -119,6 +144,7 @@ def run_study(case: Case, *, ms: Sequence[int] | None = None, realize: bool = Tr
     the same ``val_fraction`` and ``seed``, hence the same split. ``log`` receives a line per m.
     """
     l = case.lpv.n_params
+    check_sizes(ms, l)
     ms = list(range(l - 1, 0, -1)) if ms is None else [int(m) for m in ms]
     if "m" in cfnn_options:
         raise ConfigError("pass the reduced sizes as ms=[...], not m")

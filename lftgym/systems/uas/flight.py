@@ -134,12 +134,27 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Command line: ``python -m lftgym.systems.uas.flight [--out DIR]``."""
+def main(argv: list[str] | None = None) -> int:
+    """Command line: ``python -m lftgym.systems.uas.flight [--out DIR]``; returns the exit status.
+
+    The output folder is checked before the flight is flown; Ctrl-C stops it with one line.
+    """
+    import sys
+
+    from lftgym._cli import heartbeat, run_command, writable_folder
     parser = argparse.ArgumentParser(description="Fly the 60 s UAS demo flight and plot it.")
     parser.add_argument("--out", "--out-dir", dest="out_dir", default=".", help="folder for uas_flight.png")
-    run_flight(parser.parse_args(argv).out_dir)
+    args = parser.parse_args(argv)
+
+    def body() -> None:
+        writable_folder(args.out_dir)
+        print(f"flying the {DURATION:g} s demo flight (light turbulence, dt = 0.02 s) ...",
+              file=sys.stderr, flush=True)
+        with heartbeat("flight", every=5.0):
+            run_flight(args.out_dir)
+
+    return run_command(body, interrupted="nothing was saved (the plot is written at the end)")
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -203,15 +203,20 @@ def format_trim(condition: Trim) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Command line: ``python -m lftgym.systems.uas.trim [--airspeed 25] [--gamma-deg 0]``."""
+def main(argv: list[str] | None = None) -> int:
+    """Command line: ``python -m lftgym.systems.uas.trim [--airspeed 25] [--gamma-deg 0]``.
+
+    Returns the exit status: 0, or 2 with one ``error:`` line when no trim exists there.
+    """
+    from lftgym._cli import run_command
     parser = argparse.ArgumentParser(description="Print the wings-level trim of the Aerosonde UAS.")
     parser.add_argument("--airspeed", type=float, default=25.0, help="airspeed in m/s (default 25)")
     parser.add_argument("--gamma-deg", type=float, default=0.0,
                         help="flight-path angle in degrees (default 0)")
     args = parser.parse_args(argv)
-    print(format_trim(trim(args.airspeed, np.radians(args.gamma_deg))))
+    return run_command(lambda: print(format_trim(trim(args.airspeed, np.radians(args.gamma_deg)))),
+                       interrupted="nothing was saved")
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
