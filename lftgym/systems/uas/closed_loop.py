@@ -134,7 +134,10 @@ class Flight(Segment):
 
 
 def _wrap_angle(angle):
-    """``angle`` wrapped to ``[-pi, pi)``."""
+    """``angle`` wrapped to ``[-pi, pi)`` (complex-step safe: the real part is wrapped, the
+    imaginary part, a derivative, passes unchanged)."""
+    if np.iscomplexobj(angle):
+        return _wrap_angle(angle.real) + 1j * angle.imag
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
@@ -308,6 +311,36 @@ class ClosedLoop:
             return v
         return ref.control_point_values(v, np.arange(steps) * self.dt, steps * self.dt)
 
+    def step(self, x_bar, act, ctrl, eta, *, ref_bar, cos_h, sin_h, noise_path, wind, drive):
+        """One sample of the loop for a batch (steps 1-5 of the module docstring; the body of
+        :meth:`advance`, complex-step safe).
+
+        Parameters
+        ----------
+        x_bar, act, ctrl, eta : arrays (batch, .)
+            EOM deviation, actuator positions, controller and Dryden states.
+        ref_bar : array (batch, 12)
+            The reference relative to the moving trim; ``cos_h, sin_h`` (batch,) its heading's.
+        noise_path : array (batch, 12)
+            The physical sensor noise rotated into the path frame.
+        wind : array (batch, 3)
+            NED wind (m/s).
+        drive : array (batch, nw)
+            The Dryden filters' input ``B_w d_turb``.
+
+        Returns
+        -------
+        (x_next, act_next, ctrl_next, eta_next), u_bar, tracking_error
+        """
+        err = self._to_path_frame(x_bar - ref_bar, cos_h, sin_h)
+        measured = err + noise_path
+        measured[:, 8] = _wrap_angle(measured[:, 8])
+        ctrl_next, command = self.controller.step(ctrl, measured)
+        act_next = self._actuate(act, command)
+        u_bar = self._forces(x_bar, act_next, wind, eta @ self._Cw.T)
+        x_next = self._eom_step(x_bar, u_bar)
+        return (x_next, act_next, ctrl_next, eta @ self._Aw.T + drive), u_bar, err
+
     def advance(self, state: LoopState, *, steps: int, fpa, heading, steady_wind,
                 turbulence_noise, sensor_noise) -> tuple[LoopState, Segment]:
         """Run a batch of loops over ``steps`` samples.
@@ -367,14 +400,9 @@ class ClosedLoop:
         acts = np.empty((batch, steps, 4))
         with np.errstate(all="ignore"):
             for j in range(steps):
-                err = self._to_path_frame(x_bar - ref_bar[:, j], cos_h[:, j], sin_h[:, j])
-                measured = err + noise_path[:, j]
-                measured[:, 8] = _wrap_angle(measured[:, 8])
-                ctrl_next, command = self.controller.step(ctrl, measured)
-                act_next = self._actuate(act, command)
-                u_bar = self._forces(x_bar, act_next, wind[:, j], eta @ self._Cw.T)
-                x_next = self._eom_step(x_bar, u_bar)
-                eta_next = eta @ self._Aw.T + drive[:, j]
+                (x_next, act_next, ctrl_next, eta_next), u_bar, err = self.step(
+                    x_bar, act, ctrl, eta, ref_bar=ref_bar[:, j], cos_h=cos_h[:, j], sin_h=sin_h[:, j],
+                    noise_path=noise_path[:, j], wind=wind[:, j], drive=drive[:, j])
                 xs[:, j], us[:, j], errs[:, j], acts[:, j] = x_bar, u_bar, err, act_next
                 bad = ~np.all(np.isfinite(x_next) & (np.abs(x_next) < DIVERGENCE_LIMITS), axis=1)
                 bad |= ~np.all(np.isfinite(u_bar), axis=1)
