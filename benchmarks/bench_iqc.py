@@ -1,10 +1,13 @@
 """Benchmark of pipeline.iqc: assembly and solve time against LMI size, IPM, Clarabel and SCS side by side.
 
-Each case is a random LFT (fixed seed, :func:`pipeline.iqc.examples.random_lft`) with
-rate-bounded SLTV blocks (L = 2), a rectangular norm-bounded Delta_E, disturbance inputs of which
-some are banded white (Omega = 2 pi / 3, poles -0.9, 0.9), up to the case-study size (40 states,
-45 parameter channels in 6 blocks, Delta_E 12 x 13, 13 disturbances, 12 outputs). Every solve runs
-in its own subprocess with a wall-clock limit (the CPU is shared: one solve at a time).
+Columns: assembly, the solver's own time, the certificate checks (``check s``: every
+whole-circle verification of the frequency route, :func:`pipeline.iqc.frequency.fdi_holds`, or
+the eigenvalues of the KYP LMI), and the total. Each case is a random LFT (fixed seed,
+:func:`pipeline.iqc.examples.random_lft`) with rate-bounded SLTV blocks (L = 2), a rectangular
+norm-bounded Delta_E, disturbance inputs of which some are banded white (Omega = 2 pi / 3, poles
+-0.9, 0.9), up to the case-study size (40 states, 45 parameter channels in 6 blocks, Delta_E
+12 x 13, 13 disturbances, 12 outputs). Every solve runs in its own subprocess with a wall-clock
+limit (the CPU is shared: one solve at a time).
 
 Usage::
 
@@ -114,7 +117,7 @@ def main() -> None:
         print(json.dumps(run_one(*args.one)))
         return
     head = (f"{'case':7s} {'method':9s} {'solver':8s} {'dim':>4s} {'nvar':>6s} {'asm s':>7s} "
-            f"{'solve s':>8s} {'total s':>8s} {'gamma':>10s}  status")
+            f"{'solve s':>8s} {'check s':>8s} {'total s':>8s} {'gamma':>10s}  status")
     print(head)
     print("-" * len(head))
     for name in args.cases:
@@ -131,12 +134,12 @@ def main() -> None:
             except subprocess.TimeoutExpired:
                 r, err = None, f"not finished within {args.timeout:.0f} s"
             if r is None:
-                print(f"{name:7s} {method:9s} {solver:8s} {'':>4s} {'':>6s} {'':>7s} {'':>8s} "
+                print(f"{name:7s} {method:9s} {solver:8s} {'':>4s} {'':>6s} {'':>7s} {'':>8s} {'':>8s} "
                       f"{time.perf_counter() - t0:8.1f} {'-':>10s}  {err}", flush=True)
                 continue
             gamma = f"{r['gamma']:.6f}" if r["gamma"] is not None else "None"
             print(f"{name:7s} {method:9s} {solver:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
-                  f"{r['solve']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
+                  f"{r['solve']:8.2f} {r['verify']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
                   f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''})", flush=True)
 
 

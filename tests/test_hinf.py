@@ -97,3 +97,21 @@ def test_bad_input():
         bounded_real_gamma(StateSpace(plant.A, plant.B, plant.C, plant.D, plant.dt))
     with pytest.raises(SynthesisError, match="status 'infeasible"):
         bounded_real_gamma(StateSpace([[0.5]], [[1.0]], [[1.0]], [[0.0]], 1.0), gamma_max=1.0)
+
+
+def test_sweep_finds_a_sharp_peak_between_grid_points():
+    # a mode 1e-4 from the unit circle at an angle between uniform grid points, next to a broad
+    # mode that is higher on the uniform grid: the peak is the sharp one (a sweep that zoomed in
+    # on the best uniform point found 1508 of 5015)
+    def mode(r, th):
+        return r * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+    A = np.zeros((4, 4))
+    A[:2, :2], A[2:, 2:] = mode(0.9999, 1.0003), mode(0.99, 2.0)
+    B, C = np.array([[1.0], [0.0], [1.0], [0.0]]), np.array([[1.0, 0.0, 30.0, 0.0]])
+    w = 1.0003 + np.linspace(-1e-3, 1e-3, 200001)
+    resp = C @ np.linalg.solve(np.exp(1j * w)[:, None, None] * np.eye(4) - A, np.broadcast_to(B, (w.size, 4, 1)))
+    dense = np.abs(resp).max()
+    for k in (1.0, 1e4):
+        norm, freq = hinf_norm(StateSpace(A, B * k, C / k, np.zeros((1, 1)), 1.0))
+        assert norm == pytest.approx(dense, rel=1e-9) and abs(freq - 1.0003) < 1e-4

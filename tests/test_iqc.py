@@ -11,10 +11,13 @@ from scipy.integrate import quad
 from lftgym import LFT, StateSpace
 from lftgym.errors import ConfigError
 from pipeline.iqc import SLTV, BandedWhite, L2Gain, NormBounded, analyze, hinf_norm
+from pipeline.iqc.analysis import scale_outputs
 from pipeline.iqc.examples import random_lft
 from pipeline.iqc.frequency import fdi_holds, responses
 from pipeline.iqc.hinf import frozen, sigma_max
 from pipeline.iqc.multipliers import band_weights
+
+_AB = {"a": SLTV((-1, 1)), "b": SLTV((-1, 1))}
 
 
 def _nominal(lft: LFT) -> StateSpace:
@@ -226,8 +229,17 @@ def test_infeasible_problem_is_reported():
     (lambda lft: SLTV((-1.0, 1.0), pole=1.0), "unit circle"),
     (lambda lft: NormBounded(-1.0), "non-negative"),
     (lambda lft: BandedWhite([0], omega=4.0), "omega"),
+    (lambda lft: analyze(lft, _AB, eps=-1e-6), "eps .* >= 0"),
+    (lambda lft: analyze(lft, _AB, eps=float("nan"), method="frequency", solver="IPM"), "eps .* finite"),
+    (lambda lft: analyze(lft, _AB, method="frequency", grid=0), "grid must be a positive integer"),
+    (lambda lft: analyze(lft, _AB, method="frequency", solver="IPM", max_rounds=0), "max_rounds must"),
+    (lambda lft: analyze(lft, _AB, method="frequency", grid=2.5), "grid must be a positive integer"),
+    (lambda lft: analyze(scale_outputs(lft, 1e200), _AB), "G: magnitude .* rescale"),
+    (lambda lft: analyze(lft, {"a": SLTV((-1e200, 1e200)), "b": SLTV((-1, 1))}, method="frequency"),
+     "block 'a': magnitude"),
 ])
 def test_bad_input_raises_clear_errors(sltv_lft, make, match):
+    # each mistake is a ConfigError whose message says what to fix (no solver is reached)
     with pytest.raises(ConfigError, match=match):
         make(sltv_lft)
 

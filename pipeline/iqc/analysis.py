@@ -109,6 +109,40 @@ def _check_solver(solver: str, method: str) -> str:
     return name
 
 
+DATA_LIMIT = 1e100
+"""Largest magnitude :func:`analyze` accepts in the LFT and the descriptions: the analysis squares
+the data (and multiplies squares), so larger numbers overflow float64."""
+
+
+def _check_settings(eps, grid, max_rounds) -> None:
+    """Raise :class:`ConfigError` for a margin, grid size or round count out of range."""
+    real = isinstance(eps, (int, float, np.integer, np.floating)) and not isinstance(eps, bool)
+    if not (real and math.isfinite(eps) and eps >= 0):
+        raise ConfigError(f"eps (the LMI margin) must be a finite number >= 0, e.g. the default 1e-6; "
+                          f"got {eps!r}")
+    for name, value in (("grid", grid), ("max_rounds", max_rounds)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ConfigError(f"{name} must be a positive integer (the defaults are grid=24, "
+                              f"max_rounds=8); got {value!r}")
+
+
+def _check_data(lft: LFT, uncertainties) -> None:
+    """Raise :class:`ConfigError` for non-finite data or data beyond :data:`DATA_LIMIT`."""
+    values = {"the LFT matrix G": np.asarray(lft.G, dtype=float)}
+    for name, desc in (uncertainties.items() if isinstance(uncertainties, Mapping) else ()):
+        if isinstance(desc, SLTV):
+            values[f"the bounds of block {name!r}"] = np.array([*desc.bounds, desc.rate or 0.0], float)
+        elif isinstance(desc, NormBounded):
+            values[f"the bound beta of block {name!r}"] = np.array([desc.beta], float)
+    for what, v in values.items():
+        if not np.all(np.isfinite(v)):
+            raise ConfigError(f"{what}: NaN or inf found; pass finite numbers")
+        if v.size and np.abs(v).max() > DATA_LIMIT:
+            raise ConfigError(f"{what}: magnitude {np.abs(v).max():.3g} is beyond {DATA_LIMIT:g} (the "
+                              f"analysis squares the data); rescale the states, inputs, outputs or "
+                              f"parameters to sensible units")
+
+
 def recentre(lft: LFT, centers: np.ndarray) -> dict[str, np.ndarray]:
     """Partition of G after ``vartheta = C varphi + vartheta_t``, ``C = diag(centers)``.
 
@@ -263,21 +297,32 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
         frequency grid (``grid`` points, refined up to ``max_rounds`` times), then verified on the
         whole unit circle by the symplectic-pencil test (:mod:`pipeline.iqc.frequency`).
     eps : float
-        Margin: the KYP LMI is imposed as ``L + eps I <= 0``, the grid LMIs of the frequency
-        route as ``Lambda(w_k) + eps I <= 0`` (on the free inputs; the outputs are normalised, so
-        ``eps`` is relative to a nominal gain of 1). A larger margin holds between grid points
-        sooner (fewer refinement rounds) at a cost of about ``eps / 2`` in the normalised gamma.
+        Margin, finite and ``>= 0``: the KYP LMI is imposed as ``L + eps I <= 0`` (in the plant's
+        state coordinates, so its gamma depends on them: see :mod:`pipeline.iqc.kyp`), the grid LMIs of the frequency route as ``Lambda(w_k) + eps I <= 0`` (on the
+        free inputs; the outputs are normalised, so ``eps`` is relative to a nominal gain of 1).
+        A larger margin holds between grid points sooner (fewer refinement rounds) at a cost of
+        about ``eps / 2`` in the normalised gamma.
+    grid, max_rounds : int
+        Frequency route: size of the initial grid and most solves (each ``>= 1``).
     solver_options : dict, optional
         Passed to ``cvxpy.Problem.solve`` (or to :func:`pipeline.iqc.ipm.solve_grid`).
 
     Returns
     -------
     IQCResult
+
+    Raises
+    ------
+    ConfigError
+        For an unknown method or solver, a setting out of range, non-finite data or data beyond
+        :data:`DATA_LIMIT`, and malformed descriptions (see :func:`assemble`).
     """
     t0 = time.perf_counter()
     if method not in ("kyp", "frequency"):
         raise ConfigError(f"method must be 'kyp' or 'frequency', got {method!r}")
     solver = _check_solver(solver, method)
+    _check_settings(eps, grid, max_rounds)
+    _check_data(lft, uncertainties)
     base = dict(solver=solver, method=method)
     scale = performance_scale(lft, uncertainties, performance)
     assembled = assemble(scale_outputs(lft, 1.0 / scale), uncertainties, performance, signals)

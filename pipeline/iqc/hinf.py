@@ -1,14 +1,14 @@
 """An independent H-infinity norm of a discrete LTI system, by frequency sweep with refinement.
 
 Used by the tests and as a sanity check of the IQC bound with no uncertainty: it shares no code
-with the SDP route.
+with the SDP route (the sweep is :func:`lftgym.control.hinf.hinf_norm`'s).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
+from lftgym.control.hinf import hinf_norm as control_hinf_norm
 from lftgym.errors import ShapeError
 from lftgym.lft import LFT
 from lftgym.statespace import StateSpace
@@ -25,34 +25,18 @@ def sigma_max(ss: StateSpace, omegas) -> np.ndarray:
 
 
 def hinf_norm(ss: StateSpace, n_grid: int = 4000, n_refine: int = 5) -> tuple[float, float]:
-    """``(||G||_inf, w_peak)`` of a stable discrete system.
+    """``(||G||_inf, w_peak)`` of a discrete system; ``(inf, nan)`` when it is not Schur stable.
 
-    A dense grid on ``[0, pi]`` (uniform plus clustering at the pole angles) locates the peaks;
-    the ``n_refine`` largest local maxima are refined by a bounded scalar search between their
-    grid neighbours.
+    The sweep of :func:`lftgym.control.hinf.hinf_norm`: a dense grid on ``[0, pi]`` clustered
+    at the pole angles, the ``n_refine`` largest local maxima refined by a bounded scalar search,
+    all on a well-conditioned realisation of the same transfer function (input-normal
+    coordinates), so that badly scaled states or units do not change it.
     """
     if ss.dt is None:
         raise ShapeError("hinf_norm needs a discrete system")
     if ss.n and np.max(np.abs(ss.poles)) >= 1:
         return np.inf, np.nan
-    poles = ss.poles if ss.n else np.zeros(0)
-    extra = [np.abs(np.angle(p)) + np.linspace(-1, 1, 41) * max(1e-6, 2 * (1 - abs(p)))
-             for p in poles]
-    grid = np.unique(np.clip(np.concatenate([np.linspace(0, np.pi, n_grid), *extra]), 0, np.pi))
-    s = sigma_max(ss, grid)
-    interior = np.flatnonzero((s[1:-1] >= s[:-2]) & (s[1:-1] >= s[2:])) + 1
-    cands = np.unique(np.concatenate([[0, len(grid) - 1], interior]))
-    cands = cands[np.argsort(s[cands])[::-1][:n_refine]]
-    best, wbest = float(s.max()), float(grid[np.argmax(s)])
-    for i in cands:
-        lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-        if hi <= lo:
-            continue
-        r = minimize_scalar(lambda w: -sigma_max(ss, w)[0], bounds=(lo, hi), method="bounded",
-                            options={"xatol": 1e-12})
-        if -r.fun > best:
-            best, wbest = float(-r.fun), float(r.x)
-    return best, wbest
+    return control_hinf_norm(ss, n_grid=n_grid, refine=n_refine)
 
 
 def frozen(lft: LFT, rho) -> StateSpace:

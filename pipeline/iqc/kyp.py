@@ -13,14 +13,40 @@ where ``z_i = F_i [X; U]`` and ``sum_k z_i' M_i z_i >= 0`` for every admissible 
 (see :mod:`pipeline.iqc.multipliers`). The constant part ``Q = sum F' M F + ... + eps I`` is shared
 with the frequency-domain route, whose inequality is ``Phi(z)^* Q Phi(z) < 0`` on the unit circle
 with ``Phi(z) = [(zI - A)^{-1} B; I]``.
+
+Coordinates. Neither the LMI's feasibility nor the FDI depends on the state coordinates, but a
+numerical solver and an eigenvalue test do: a plant in physical units (states of 1e-4 and 1e4, a
+lightly damped mode) makes ``[A B]`` and ``Q`` badly scaled. :func:`coordinates` gives each
+augmented system well-conditioned state coordinates ``X = T Xs`` (diagonal balancing, then
+input-normal: ``As As' + Bs Bs' = I`` on the reachable subspace, then the states divided by their
+largest response to a unit input), built from ``(A, B)`` alone, so that they are the same whatever
+the coordinates the plant came in (up to an orthogonal change, which changes no eigenvalue), and
+an input scaling ``U = S Us``; the frequency route's whole-circle check runs in them
+(:func:`pipeline.iqc.frequency.fdi_holds`).
+
+The KYP route is coordinate-dependent, by choice: its margin ``eps I`` acts on ``[X; U]`` in the
+plant's coordinates, which adds ``eps (1 + ||(zI - A)^{-1} B||^2)`` to the normalised
+``gamma^2`` at worst (a pole at 0.999 with ``B = 1``: 1414 for a true 1000 at ``eps = 1e-6``;
+with ``B = 1e-3`` and ``C = 1e3``, 1000.001). Its gamma is still an upper bound in any coordinates:
+the certificate is checked by the eigenvalues of the assembled LMI at ``eps = 0``. The two
+coordinate-free margins tried were worse on the benchmark cases: posing the SDP in the
+coordinates of :func:`coordinates` made Clarabel 3 to 8 times slower and SCS unverified on the
+"small" case (input-normal coordinates magnify the weakly reachable filter states), and a state
+margin ``eps I / kappa`` (``kappa`` the peak of ``||(zI - A)^{-1} B||^2``) left SCS's first-order
+accuracy uncovered (unverified on "small"). The frequency route, which the study uses, has its
+margin on the free inputs only. ``tests/test_iqc_scaling.py`` shows what the KYP route does.
 """
 
 from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
 import scipy.linalg as sla
 
+from lftgym.control.hinf import input_normal
 from pipeline.iqc.multipliers import Filter
 
 
@@ -133,6 +159,62 @@ class Augmented:
         return self.lift(sig.y), self.lift(sig.d(np.flatnonzero(sig.d_pos >= 0)))
 
 
+@dataclass(frozen=True)
+class Coordinates:
+    """Well-conditioned coordinates ``X = T Xs``, ``U = S Us`` of an augmented system.
+
+    Attributes
+    ----------
+    T, S : arrays
+        The state transformation (invertible) and the input scaling (diagonal, positive).
+    A, B : arrays
+        ``T^{-1} A T`` and ``T^{-1} B S``.
+    """
+
+    T: np.ndarray
+    S: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+
+    def form(self, Q: np.ndarray) -> np.ndarray:
+        """``W' Q W`` with ``W = diag(T, S)``: the quadratic form ``Q`` in these coordinates."""
+        W = sla.block_diag(self.T, self.S)
+        return W.T @ Q @ W
+
+
+_coordinates_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def coordinates(aug: Augmented) -> Coordinates:
+    """Input-normal coordinates of ``aug``, states divided by their peak gain, unit inputs (cached).
+
+    ``T`` is :func:`lftgym.control.hinf.input_normal`'s (exact diagonal balancing, applied first,
+    then the controllability Gramian made ``I``), times ``sqrt(kappa)``, ``kappa`` the largest
+    ``||(zI - A)^{-1} B||_F^2`` on a grid of 128 frequencies and at the angles of the poles, so that
+    a unit input drives no state above about 1 at any frequency. ``S`` then gives the columns of
+    ``T^{-1} B S`` unit norm (1 for a column of zeros).
+    """
+    if aug not in _coordinates_cache:
+        d, T = input_normal(aug.A, aug.B)
+        A, B = aug.A * d[None, :] / d[:, None], aug.B / d[:, None]     # exact: powers of two
+        A, B, T = np.linalg.solve(T, A @ T), np.linalg.solve(T, B), d[:, None] * T
+        root = np.sqrt(_peak_gain2(A, B))
+        norms = np.linalg.norm(B, axis=0) / root
+        S = np.diag(1.0 / np.where(norms > 0, norms, 1.0))
+        _coordinates_cache[aug] = Coordinates(T * root, S, A, B @ S / root)
+    return _coordinates_cache[aug]
+
+
+def _peak_gain2(A: np.ndarray, B: np.ndarray) -> float:
+    """``max ||(e^{iw} I - A)^{-1} B||_F^2`` over a grid and the pole angles (1 when it is 0)."""
+    poles = np.linalg.eigvals(A)
+    w = np.unique(np.concatenate([np.linspace(0.0, np.pi, 128), np.abs(np.angle(poles))]))
+    lhs = np.exp(1j * w)[:, None, None] * np.eye(A.shape[0]) - A
+    resp = np.linalg.solve(lhs, np.broadcast_to(B.astype(complex), (len(w), *B.shape)))
+    peak = float(np.max(np.sum(np.abs(resp) ** 2, axis=(1, 2))))
+    return peak if np.isfinite(peak) and peak > 0 else 1.0
+
+
 def quadratic_form(terms, Fy: np.ndarray, Fd: np.ndarray, gamma2, eps: float):
     """``Q = sum F' M F + Fy' Fy - gamma2 Fd' Fd + eps I`` (cvxpy expression or array)."""
     n = Fy.shape[1]
@@ -161,7 +243,11 @@ def max_eig(M: np.ndarray) -> float:
 
 
 def kyp_problem(aug: Augmented, terms, eps):
-    """The cvxpy KYP SDP (``eps`` a float or a cvxpy Parameter); returns (P, gamma2, constraint)."""
+    """The cvxpy KYP SDP (``eps`` a float or a cvxpy Parameter); returns (P, gamma2, constraint).
+
+    The margin ``eps I`` acts on the plant's own states too, so the gamma it gives depends on their
+    coordinates (see the module docstring); the certificate check does not.
+    """
     P = cp.Variable((aug.nX, aug.nX), symmetric=True, name="P") if aug.nX else np.zeros((0, 0))
     g = cp.Variable(nonneg=True, name="gamma2")
     Fy, Fd = aug.perf()
