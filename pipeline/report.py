@@ -343,7 +343,8 @@ def _markdown(res: dict, found: dict, plots: list[str], run: dict, config: Study
     disc = cov["discrepancy"][-1] if cov["discrepancy"] else None
     L += ["## Model", "",
           f"Sample time {_g(res['dt'])} s. The LPV model has l = {len(res['lpv']['params'])} scheduling "
-          f"parameter{'' if len(res['lpv']['params']) == 1 else 's'} rho = {', '.join(res['lpv']['params'])} (priority order {', '.join(res['lpv']['order'])}); "
+          f"parameter{'' if len(res['lpv']['params']) == 1 else 's'} rho = {', '.join(res['lpv']['params'])} "
+          f"(priority order {', '.join(res['lpv']['order'])}); "
           f"the full LFT's Delta has size {res['lft']['delta_size']} (blocks "
           f"{', '.join(f'{k}: {v}' for k, v in res['lft']['block_sizes'].items())}).", "",
           f"Coverage data: {cov['method']}, {cov['n_runs']} runs in the database, {cov['rejected']} rejected "
@@ -462,9 +463,12 @@ def _disturbance(res: dict) -> list[str]:
     for name, unit, scale in zip(dist["channels"], dist["units"], dist["scale"]):
         L.append(f"| {name} | {unit} | {_g(scale)} |")
     if dist.get("hinf_by_group"):
-        L += ["", "H-inf norm of the linear loop from each group of channels of d to x_bar:", "",
-              "| group | H-inf norm |", "|---|---|"]
-        L += [f"| {g} | {_g(v)} |" for g, v in dist["hinf_by_group"].items()]
+        before = dist.get("hinf_by_group_physical", {})
+        L += ["", "H-inf norm of the linear loop from each group of channels of d to x_bar, in these units "
+              "and in the physical units used before (sensor noise in the states' units, turbulence per "
+              "unit variance of its held samples):", "",
+              "| group | H-inf norm (normalised d) | before (physical units) |", "|---|---|---|"]
+        L += [f"| {g} | {_g(v)} | {_g(before[g]) if g in before else '-'} |" for g, v in dist["hinf_by_group"].items()]
     return L + [""]
 
 

@@ -464,8 +464,9 @@ class ClosedLoop:
         """Everything but the EOM, linearised at trim with the reference at trim, as one LTI system.
 
         States ``[actuators (4), controller (7), Dryden (5)]`` (deviations); inputs
-        ``[x_bar (12); d (18)]`` (d normalised as in the module docstring); output ``u_bar`` (6). Closing it with ``A_d, B_d`` of the
-        linearised EOM gives the linear closed loop (the LFT's nominal part, Fig. 2/3).
+        ``[x_bar (12); d (18)]`` (d normalised as in the module docstring); output ``u_bar`` (6).
+        Closing it with ``A_d, B_d`` of the linearised EOM gives the linear closed loop (the LFT's
+        nominal part, Fig. 2/3).
         """
         c = self.controller.system
         Aa, Ba, Fx, Fa, Fw = self._Aa, self._Ba, self._Fx, self._Fa, self._Fw
