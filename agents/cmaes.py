@@ -1,40 +1,122 @@
 """CMA-ES falsification on Optuna studies, with IPOP restarts and persistent, shareable storage.
 
-Each generation is asked from Optuna's ``CmaEsSampler`` (backed by the ``cmaes`` package), simulated
-as ONE batch through ``evaluate`` and told back. Optuna 5 ignores ``restart_strategy``, so the
-IPOP restarts (Auger & Hansen 2005) are ours: when a generation has converged or the run has stalled,
-a new study-run starts at a random point with the population multiplied by ``inc_popsize``.
+The search is CMA-ES from the ``cmaes`` package (the engine behind Optuna's ``CmaEsSampler``); the
+Optuna study is its record and its meeting point. Each generation is asked locally, simulated as
+ONE batch through ``evaluate`` and then stored, each trial complete in one transaction
+(``study.add_trial``: its value, its parameters in the user attribute ``x``, its ``generation``),
+so a killed worker can leave no trial RUNNING and nothing half-written. The CMA-ES state is not
+stored: it is a deterministic function of the study's trials (the first ``popsize`` trials by
+number of each generation are told, in that order), so every worker, and every resumed run,
+replays the same state from the storage, reading only the trials it has not seen yet.
+Optuna 5 ignores ``restart_strategy``, so the IPOP restarts (Auger & Hansen 2005) are ours: when
+a generation has converged or the run has stalled, a new study-run starts at a random point with
+the population multiplied by ``inc_popsize``; the decision is replayed like the state, so workers
+on one study restart together.
 
 Study-runs are named ``NAME`` (run 0) and ``NAME:ipopK`` (restart K) in one Optuna storage: in memory
 by default; ``sqlite:///file.db`` or ``journal:///path/file.log`` (a journal file) to persist and
-resume; an RDB URL (``postgresql://...``) shared by worker processes on several machines. Workers on
-one study cooperate: the sampler restores its state from the storage's trials, and a restart
-created by one worker is joined by the others (see ``python -m agents.workers``).
+resume; an RDB URL (``postgresql://...``) shared by worker processes on several machines (see
+``python -m agents.workers``). The process that creates a study-run evaluates its start point
+(``generation`` -1) first; the others join it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
 import math
+import os
 import time
-import warnings
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 import optuna
-from optuna.distributions import FloatDistribution
-from optuna.trial import TrialState
+from optuna.storages.journal import JournalFileBackend
+from optuna.trial import TrialState, create_trial
 
 from agents.base import Agent, CountingEvaluator, check_int
 from lftgym.errors import ConfigError
 
+__all__ = ["CmaEs", "latest_run", "open_storage", "run_name", "study_trials"]
+
 _ATTR_WAIT_S = 30.0
+_RETRY_S = 60.0  # how long a worker waits for a database that went away
+_CREATE_TRIES = 3  # tries to open an RDB storage (the first may lose a race to create its tables)
+_START = -1  # the generation label of a study-run's start point
 
 
-def open_storage(url: str | None):
+@contextlib.contextmanager
+def _flock(path: str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (created if missing) for the ``with`` block.
+
+    Optuna's journal locks are lock *files*, which a killed holder leaves behind: the other
+    workers then wait out a 30 s grace period. The kernel releases a ``flock`` when its holder dies.
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing the last descriptor releases the lock
+
+
+class _JournalFile(JournalFileBackend):
+    """Optuna's journal file, written under :func:`_flock`, that survives a torn last line.
+
+    A writer killed in the middle of a write leaves a last line without its newline. Optuna's
+    reader skips such a line while it is the last one, but the next write would be glued to it
+    and the file would no longer parse; so each write first cuts a torn tail off (under the lock,
+    where no other writer can be half-way through a line).
+    """
+
+    def __init__(self, path: str) -> None:
+        super().__init__(path)
+        self._file = path
+
+    def append_logs(self, logs: list[dict[str, Any]]) -> None:
+        """Append ``logs`` after removing a torn last line, if any."""
+        data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs) + "\n").encode()
+        with _flock(self._file + ".flock"), open(self._file, "rb+") as f:
+            end = f.seek(0, os.SEEK_END)
+            if end:
+                f.seek(end - 1)
+                if f.read(1) != b"\n":
+                    f.truncate(_last_line_end(f, end))
+            f.seek(0, os.SEEK_END)
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _last_line_end(f, end: int, chunk: int = 1 << 16) -> int:
+    """Offset just after the last newline of the binary file ``f`` of size ``end`` (0 if none)."""
+    pos = end
+    while pos > 0:
+        start = max(0, pos - chunk)
+        f.seek(start)
+        i = f.read(pos - start).rfind(b"\n")
+        if i >= 0:
+            return start + i + 1
+        pos = start
+    return 0
+
+
+def open_storage(url):
     """An Optuna storage from a URL: ``None`` (in memory), ``journal:PATH``, or an RDB URL.
 
-    ``journal:///abs/path.log`` and ``journal:rel/path.log`` give a
-    ``JournalStorage(JournalFileBackend(path))``; ``sqlite:///...``, ``postgresql://...`` and other
-    SQLAlchemy URLs give an ``RDBStorage``.
+    ``journal:///abs/path.log`` and ``journal:rel/path.log`` give a journal-file storage (Optuna's
+    ``JournalStorage`` on its file backend, with a lock that a killed worker cannot leave held and
+    a repair of a torn last line); ``sqlite:///...``, ``postgresql://...`` and other SQLAlchemy URLs
+    give an ``RDBStorage``, whose tables are created on first use. A storage object is returned
+    as it is.
+
+    Raises
+    ------
+    ConfigError
+        For a URL that cannot be parsed, a missing database driver, or a database that cannot be
+        reached; the message names the URL without its password.
     """
     if url is None:
         return optuna.storages.InMemoryStorage()
@@ -45,13 +127,74 @@ def open_storage(url: str | None):
         path = path[2:] if path.startswith("///") else path
         if not path:
             raise ConfigError("a journal storage URL needs a file: journal:///path/to/study.log")
-        from optuna.storages.journal import JournalFileBackend
-
-        return optuna.storages.JournalStorage(JournalFileBackend(path))
+        folder = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(folder):
+            raise ConfigError(f"the folder of journal file {path} does not exist; create it first")
+        return optuna.storages.JournalStorage(_JournalFile(path))
     if "://" in url:
-        return optuna.storages.RDBStorage(url)
+        return _open_rdb(url)
     raise ConfigError(f"unknown storage URL {url!r}; use journal:///path.log, sqlite:///path.db or "
                       "an RDB URL such as postgresql://user@host/db")
+
+
+def _open_rdb(url: str):
+    """``RDBStorage(url)`` with its failures turned into one-line :class:`ConfigError` messages."""
+    from sqlalchemy import exc as sa_exc
+    from sqlalchemy.engine import make_url
+
+    try:
+        shown = make_url(url).render_as_string(hide_password=True)
+    except (sa_exc.ArgumentError, ValueError):
+        raise ConfigError(f"cannot parse storage URL {url.split('@')[-1]!r}; write it as "
+                          "dialect://user:password@host:port/database") from None
+    for attempt in range(_CREATE_TRIES):
+        try:
+            return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
+        except sa_exc.NoSuchModuleError:
+            raise ConfigError(f"storage URL {shown}: unknown database kind; use sqlite:///path.db "
+                              "or postgresql://user@host/db") from None
+        except ImportError as exc:
+            cause = exc.__cause__ or exc
+            hint = " (pip install 'lftgym[postgres]')" if shown.startswith("postgresql") else ""
+            raise ConfigError(f"storage URL {shown}: its database driver is missing: {cause}{hint}"
+                              ) from None
+        except (sa_exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as exc:
+            # two processes (on two machines, say) that create the tables of a new database at
+            # once: one of them fails ("already exists", a duplicate key); the tables are there
+            # on the next try
+            error = getattr(exc, "orig", None) or exc.__cause__ or exc
+            if attempt + 1 < _CREATE_TRIES:
+                time.sleep(0.5)
+    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    raise ConfigError(f"cannot open storage {shown}: {first}")
+
+
+def _retry(op: Callable[[], Any], wait_s: float = _RETRY_S) -> Any:
+    """``op()``, tried again for up to ``wait_s`` seconds while the database cannot be reached.
+
+    A database server that restarts (or a network that drops, or a SQLite file locked too long)
+    fails the operations in flight with an ``OperationalError`` (Optuna wraps those of a commit in
+    a ``StorageInternalError``); the connection pool replaces its dead connections
+    (``pool_pre_ping``), so the worker waits and goes on instead of dying. A commit whose answer
+    was lost with its connection is written again: the one case where a trial can be stored twice.
+    """
+    from sqlalchemy.exc import OperationalError, PendingRollbackError
+
+    deadline = time.monotonic() + wait_s
+    pause = 0.1
+    while True:
+        try:
+            return op()
+        except (OperationalError, optuna.exceptions.StorageInternalError) as exc:
+            # the connection was lost, or its session still holds the transaction it broke
+            causes = [exc]
+            while len(causes) < 10 and (causes[-1].__cause__ or causes[-1].__context__):
+                causes.append(causes[-1].__cause__ or causes[-1].__context__)
+            lost = any(isinstance(c, (OperationalError, PendingRollbackError)) for c in causes)
+            if not lost or time.monotonic() + pause > deadline:
+                raise
+            time.sleep(pause)
+            pause = min(2 * pause, 2.0)
 
 
 def run_name(study_name: str, k: int) -> str:
@@ -59,11 +202,18 @@ def run_name(study_name: str, k: int) -> str:
     return study_name if k == 0 else f"{study_name}:ipop{k}"
 
 
+def _has_study(storage, name: str) -> bool:
+    try:
+        storage.get_study_id_from_name(name)
+    except KeyError:
+        return False
+    return True
+
+
 def latest_run(storage, study_name: str) -> int:
     """Index of the newest study-run of ``study_name`` in ``storage``, -1 if there is none."""
-    names = {s.study_name for s in storage.get_all_studies()}
     k = -1
-    while run_name(study_name, k + 1) in names:
+    while _has_study(storage, run_name(study_name, k + 1)):
         k += 1
     return k
 
@@ -84,16 +234,49 @@ def _sub_seed(seed: int | None, *keys: int) -> int | None:
     return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0] % (2**31 - 1))
 
 
-class _Run:
-    """One study-run: its Optuna study, restart index, population size and stall history."""
+def _ask_seed(seed: int | None, rng: np.random.Generator, *keys: int) -> int:
+    """A sampling seed: derived from ``seed`` and ``keys``, or drawn from ``rng`` without a seed."""
+    sub = _sub_seed(seed, *keys)
+    return int(rng.integers(2**31 - 1)) if sub is None else sub
 
-    def __init__(self, study, k: int, popsize: int) -> None:
-        self.study, self.k, self.popsize = study, k, popsize
-        self.best_history: list[float] = []
+
+class _Run:
+    """One study-run: its study, its CMA-ES state replayed from the study's trials, its history.
+
+    Parameters
+    ----------
+    study : optuna.Study
+        The study-run.
+    k : int
+        Restart index.
+    optimizer : cmaes.CMA or cmaes.SepCMA
+        The CMA-ES state at the run's start (mean ``(x0 + 1) / 2`` in the unit box).
+    """
+
+    def __init__(self, study, k: int, optimizer) -> None:
+        self.study, self.k, self.optimizer = study, k, optimizer
+        self.popsize = int(optimizer.population_size)
+        self.n_seen = 0  # trials of the study already filed
+        self.pending: dict[int, list[tuple[np.ndarray, float]]] = {}  # generation -> (x, value)
+        self.best_history: list[float] = []  # best told objective after each told generation
+        self.asks = 0  # generations asked by this process (a new sampling seed each time)
+        self.converged = False
+
+    def read(self) -> None:
+        """File the trials written since the last read under their generation."""
+        trials = self.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        for t in sorted(trials[self.n_seen:], key=lambda t: t.number):
+            g = t.user_attrs.get("generation")
+            if g is None or "x" not in t.user_attrs:
+                raise ConfigError(f"trial {t.number} of study {self.study.study_name!r} was not "
+                                  "written by agents.cmaes; use another study name")
+            if g >= self.optimizer.generation:
+                self.pending.setdefault(g, []).append((np.asarray(t.user_attrs["x"]), t.value))
+        self.n_seen = len(trials)
 
 
 class CmaEs(Agent):
-    """CMA-ES through Optuna's ``CmaEsSampler`` with IPOP restarts.
+    """CMA-ES (the ``cmaes`` package) on an Optuna study, with IPOP restarts.
 
     Parameters
     ----------
@@ -115,11 +298,17 @@ class CmaEs(Agent):
         Stall: no improvement above ``tol_fun`` for this many generations; default
         ``10 + ceil(30 param_dim / popsize)`` (Hansen's TolHistFun length).
     storage : str, optional
-        Storage URL (see :func:`open_storage`); default in memory.
+        Storage URL or storage object (see :func:`open_storage`); default in memory.
     study_name : str
         Base name of the study-runs.
     separable : bool
         Use separable CMA (diagonal covariance), cheaper in high dimension.
+
+    Notes
+    -----
+    The settings that define a study-run's CMA-ES state (``popsize``, ``sigma0``, ``x0``,
+    ``separable``) are stored with the run by the process that creates it; a process that joins
+    the run uses the stored ones, so that all workers replay one state.
     """
 
     name = "cmaes"
@@ -146,46 +335,48 @@ class CmaEs(Agent):
 
     # -- study-runs -------------------------------------------------------------------------------
     def _popsize(self, dim: int, k: int) -> int:
-        base = self.popsize or 4 + int(math.floor(3 * math.log(dim)))
+        base = self.popsize or 4 + math.floor(3 * math.log(dim))
         return int(base * self.inc_popsize**k)
 
-    def _open_run(self, storage, k: int, dim: int, rng, seed: int | None) -> _Run:
-        """Create study-run ``k`` (or join it if another worker created it) with its sampler."""
+    def _open_run(self, storage, k: int, dim: int, rng, seed: int | None) -> tuple[_Run, bool]:
+        """Create study-run ``k`` (or join it if another process created it).
+
+        Returns the run and whether this call created it.
+        """
         name = run_name(self.study_name, k)
+        if k == 0 and self.x0 is not None and len(self.x0) != dim:
+            raise ConfigError(f"x0 has {len(self.x0)} entries, the env has {dim} parameters")
         try:
             study = optuna.create_study(storage=storage, study_name=name, direction="maximize",
                                         sampler=optuna.samplers.RandomSampler())
         except optuna.exceptions.DuplicatedStudyError:
             study = optuna.load_study(study_name=name, storage=storage,
                                       sampler=optuna.samplers.RandomSampler())
+            created = False
         else:
             if k == 0 and self.x0 is not None:
-                if len(self.x0) != dim:
-                    raise ConfigError(f"x0 has {len(self.x0)} entries, the env has {dim} parameters")
                 x0 = np.clip(self.x0, -1.0, 1.0)
             else:
                 x0 = np.zeros(dim) if k == 0 else rng.uniform(-1.0, 1.0, dim)
             study.set_user_attr("param_dim", dim)
             study.set_user_attr("popsize", self._popsize(dim, k))
-            study.enqueue_trial({f"p{i}": float(v) for i, v in enumerate(x0)})
-            study.set_user_attr("x0", [float(v) for v in x0])
+            study.set_user_attr("sigma0", self.sigma0 or 1.0 / 6.0)
+            study.set_user_attr("separable", self.separable)
+            study.set_user_attr("x0", [float(v) for v in x0])  # last: the others wait for it
+            created = True
         attrs = self._wait_attrs(study)
         if attrs["param_dim"] != dim:
             raise ConfigError(f"study {name!r} searches {attrs['param_dim']} parameters but the env "
                               f"has {dim}; use another study name")
-        x0 = attrs["x0"]
-        with warnings.catch_warnings():
-            # x0 and sigma0 are deprecated since Optuna 4.9 (removal planned for 6.0) but still
-            # honoured in 5.x; restarts need x0, so keep using them and silence the notice.
-            warnings.filterwarnings("ignore", message=".*(x0|sigma0).*deprecated.*",
-                                    category=FutureWarning)
-            study.sampler = optuna.samplers.CmaEsSampler(
-                x0=None if not any(x0) else {f"p{i}": v for i, v in enumerate(x0)},
-                sigma0=self.sigma0, popsize=attrs["popsize"], n_startup_trials=0,
-                seed=_sub_seed(seed, k),
-                independent_sampler=optuna.samplers.RandomSampler(seed=_sub_seed(seed, k, 1)),
-                warn_independent_sampling=False, use_separable_cma=self.separable)
-        return _Run(study, k, attrs["popsize"])
+        # imported here: the cmaes package imports scipy.stats, about 1 s
+        from cmaes import CMA, SepCMA
+
+        mean = (np.asarray(attrs["x0"], dtype=float) + 1.0) / 2.0
+        cls = SepCMA if attrs["separable"] and dim > 1 else CMA
+        optimizer = cls(mean=mean, sigma=attrs["sigma0"], bounds=np.tile([0.0, 1.0], (dim, 1)),
+                        seed=_ask_seed(seed, rng, k), n_max_resampling=10 * dim,
+                        population_size=attrs["popsize"])
+        return _Run(study, k, optimizer), created
 
     @staticmethod
     def _wait_attrs(study) -> dict:
@@ -201,8 +392,7 @@ class CmaEs(Agent):
             time.sleep(0.05)
 
     def _should_restart(self, run: _Run, params: np.ndarray, values: np.ndarray, dim: int) -> bool:
-        best = run.study.best_value
-        run.best_history.append(best)
+        best = run.best_history[-1]
         scale = max(1.0, abs(best))
         if len(values) > 1 and (np.ptp(values) <= self.tol_fun * scale
                                 or params.std(axis=0).max() <= self.tol_x):
@@ -211,36 +401,57 @@ class CmaEs(Agent):
         hist = run.best_history
         return len(hist) > patience and hist[-1] - hist[-1 - patience] <= self.tol_fun * scale
 
+    def _replay(self, run: _Run, dim: int) -> None:
+        """Read the run's new trials and tell every generation that is complete.
+
+        A generation is complete when the study holds ``popsize`` of its trials; the first
+        ``popsize`` by trial number are told (trial numbers follow commit order in every Optuna
+        storage, so every process tells the same ones). Sets ``run.converged`` when the run
+        should restart.
+        """
+        _retry(run.read)
+        opt = run.optimizer
+        while not run.converged and len(run.pending.get(opt.generation, ())) >= run.popsize:
+            told = run.pending.pop(opt.generation)[: run.popsize]
+            params = np.array([x for x, _ in told])
+            values = np.array([v for _, v in told])
+            opt.tell([((x + 1.0) / 2.0, -v) for x, v in told])
+            run.best_history.append(max([float(values.max()), *run.best_history[-1:]]))
+            run.converged = self.restarts and self._should_restart(run, params, values, dim)
+
+    @staticmethod
+    def _write(run: _Run, params: np.ndarray, values: np.ndarray, generation: int) -> None:
+        """Store a batch of evaluated parameters as complete trials, each in one transaction."""
+        for x, v in zip(params, values):
+            trial = create_trial(value=float(v), user_attrs={"x": [float(p) for p in x],
+                                                             "generation": int(generation)})
+            _retry(lambda t=trial: run.study.add_trial(t))
+
     # -- search -----------------------------------------------------------------------------------
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         dim = evaluator.param_dim
         storage = open_storage(self.storage)
         rng = np.random.default_rng(seed)
-        dists = {f"p{i}": FloatDistribution(-1.0, 1.0) for i in range(dim)}
         resumed = len(study_trials(storage, self.study_name))
-        run = self._open_run(storage, max(latest_run(storage, self.study_name), 0), dim, rng, seed)
-        runs_used = [run]
+        k = max(latest_run(storage, self.study_name), 0)
+        runs_used: list[_Run] = []
         while evaluator.remaining > 0:
-            newest = latest_run(storage, self.study_name)
-            if newest > run.k:  # another worker restarted: join its run
-                run = self._open_run(storage, newest, dim, rng, seed)
-                runs_used.append(run)
-            first = not run.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-            n = min(1 if first else run.popsize, evaluator.remaining)
-            trials = [run.study.ask(fixed_distributions=dists) for _ in range(n)]
-            params = np.array([[p[f"p{i}"] for i in range(dim)] for p in (t.params for t in trials)])
-            try:
-                values = evaluator.evaluate(params)
-            except BaseException:
-                for t in trials:
-                    run.study.tell(t, state=TrialState.FAIL)
-                raise
-            for t, v in zip(trials, values):
-                run.study.tell(t, float(v))
-            if not first and self.restarts and self._should_restart(run, params, values, dim):
-                run = self._open_run(storage, run.k + 1, dim, rng, seed)
-                runs_used.append(run)
+            run, created = self._open_run(storage, k, dim, rng, seed)
+            runs_used.append(run)
+            if created:  # the creator evaluates the start point
+                x0 = np.asarray(run.study.user_attrs["x0"])[None, :]
+                self._write(run, x0, evaluator.evaluate(x0), _START)
+            self._replay(run, dim)
+            while evaluator.remaining > 0 and not run.converged:
+                n = min(run.popsize, evaluator.remaining)
+                generation = run.optimizer.generation
+                run.optimizer.reseed_rng(_ask_seed(seed, rng, run.k, generation, run.asks))
+                run.asks += 1
+                params = 2.0 * np.array([run.optimizer.ask() for _ in range(n)]) - 1.0
+                self._write(run, params, evaluator.evaluate(params), generation)
+                self._replay(run, dim)
+            k = run.k + 1
         evaluator.result.extras.update(
             study_name=self.study_name, runs=[r.k for r in runs_used],
             popsizes=[r.popsize for r in runs_used], resumed_trials=resumed)

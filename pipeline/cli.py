@@ -20,6 +20,7 @@ COMMANDS = {
     "cfnn": ("pipeline.cfnn.__main__", "the CFNN parameter-reduction study (Table I)"),
     "train": ("agents.train", "train an RL falsification agent"),
     "benchmark": ("agents.benchmark", "benchmark the falsification agents"),
+    "workers": ("agents.workers", "run CMA-ES worker processes on one shared Optuna study"),
 }
 
 

@@ -31,8 +31,8 @@ def test_stopped_study_resumes_from_journal(tmp_path):
     assert len(trials) == 45 == first.n_simulations + second.n_simulations
     assert sorted(t.number for t in trials) == list(range(45))
     # the resumed run did not start over from the initial point (it is trial 0 only)
-    centre = [t for t in trials if np.allclose(list(t.params.values()), 0.0)]
-    assert [t.number for t in centre] == [0]
+    centre = [t for t in trials if np.allclose(t.user_attrs["x"], 0.0)]
+    assert [t.number for t in centre] == [0] and trials[0].user_attrs["generation"] == -1
     # the stored values are the simulated objectives, in order
     stored = [t.value for t in sorted(trials, key=lambda t: t.number)]
     np.testing.assert_allclose(stored, np.concatenate([first.objectives, second.objectives]))
@@ -43,7 +43,7 @@ def test_stopped_study_resumes_from_journal(tmp_path):
 def test_ipop_restarts_double_the_population(tmp_path):
     storage = optuna.storages.InMemoryStorage()
     env = QuadraticEnv()
-    result = agents.make("cmaes", storage=storage, study_name="ipop", popsize=4, tol_x=0.3).run(
+    result = agents.make("cmaes", storage=storage, study_name="ipop", popsize=4, tol_x=0.35).run(
         env, 120, seed=1)
     runs = result.extras["runs"]
     assert len(runs) >= 3 and runs == list(range(len(runs)))
@@ -56,7 +56,8 @@ def test_ipop_restarts_double_the_population(tmp_path):
         study = optuna.load_study(study_name=run_name("ipop", k), storage=storage)
         first = study.trials[0]
         if first.state == optuna.trial.TrialState.COMPLETE:  # (the last run may be unstarted)
-            assert first.params == {f"p{i}": v for i, v in enumerate(study.user_attrs["x0"])}
+            assert first.user_attrs["x"] == study.user_attrs["x0"]
+            assert first.user_attrs["generation"] == -1
             checked += 1
     assert checked >= 2
 

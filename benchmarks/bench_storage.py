@@ -1,0 +1,188 @@
+"""Storage cost of CMA-ES falsification: in memory, SQLite, journal file and PostgreSQL side by side.
+
+For one budget (total simulations) on one problem it measures, each on a fresh storage:
+
+- ``1 process``: ``CmaEs(storage=...).run(env, budget)`` in this process, after a warm-up run, and
+  its overhead per trial: its wall time less the time spent simulating (the result's evaluation
+  times), over the budget;
+- ``2 workers``: two spawned processes on one study, ``budget / 2`` each: ``search`` is the wall
+  time from a common start signal (both imported, env built) to the last worker's end;
+  ``command`` is the wall time of the whole ``lftgym workers`` command (process starts,
+  imports and the summary included);
+
+and prints each time with its ratio to the single-process in-memory wall time (the target of
+issue 17: at most 2 for 2 workers on PostgreSQL). PostgreSQL is a throwaway server started here
+(``tests/pg_server.py``) unless ``--postgres URL`` names a database (the benchmark writes the
+studies ``one``, ``search`` and ``command`` there: give it an empty one). ``--fresh-starts N``
+also runs the workers command N times in a row on fresh SQLite files and counts the failures.
+
+Usage: ``python benchmarks/bench_storage.py [--env lti-20] [--budget 400] [--fresh-starts 20]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import multiprocessing as mp
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pipeline.threads import single_threaded_blas
+
+TESTS = Path(__file__).resolve().parent.parent / "tests"
+KINDS = ("memory", "journal", "sqlite", "postgresql")
+
+
+def _search_worker(url: str, study: str, env: str, budget: int, seed: int, popsize, ready, go,
+                   done) -> None:
+    """A worker process: import and build everything, wait for ``go``, time the search."""
+    import agents
+    from agents.problems import make_env
+
+    e = make_env(env)
+    agent = agents.make("cmaes", storage=url, study_name=study, popsize=popsize)
+    ready.put(seed)
+    go.wait()
+    agent.run(e, budget, seed=seed)
+    done.put(time.perf_counter())
+
+
+def two_worker_search(url: str, args, study: str) -> float:
+    """Seconds from the common start to the last of two workers' end (``budget / 2`` each)."""
+    from agents.cmaes import open_storage
+
+    open_storage(url)  # the tables, once, as `lftgym workers` does
+    ctx = mp.get_context("spawn")
+    ready, done, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_search_worker, args=(url, study, args.env, args.budget // 2, i,
+                                                     args.popsize, ready, go, done))
+             for i in range(2)]
+    for p in procs:
+        p.start()
+    for _ in procs:
+        ready.get(timeout=300)
+    start = time.perf_counter()
+    go.set()
+    ends = [done.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    if any(p.exitcode for p in procs):
+        raise RuntimeError(f"a worker failed on {url}")
+    return max(ends) - start
+
+
+def two_worker_command(url: str, args, study: str, out: Path) -> float:
+    """Seconds of the whole ``lftgym workers`` command with 2 workers, ``budget / 2`` each."""
+    from agents import workers
+
+    argv = ["--storage", url, "--study", study, "--workers", "2", "--env", args.env,
+            "--budget", str(args.budget // 2), "--out", str(out)]
+    if args.popsize:
+        argv += ["--popsize", str(args.popsize)]
+    start = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        rc = workers.main(argv)
+    if rc != 0:
+        raise RuntimeError(f"lftgym workers failed on {url}")
+    return time.perf_counter() - start
+
+
+def one_process(url, args, env, study: str) -> tuple[float, float]:
+    """Seconds of one in-process CMA-ES run of the whole budget on storage ``url``, and its
+    overhead per trial in milliseconds (wall time less simulation time, over the budget)."""
+    import agents
+
+    agent = agents.make("cmaes", storage=url, study_name=study, popsize=args.popsize)
+    start = time.perf_counter()
+    result = agent.run(env, args.budget, seed=0)
+    wall = time.perf_counter() - start
+    simulating = sum(e.wall_time for e in result.evaluations)
+    return wall, 1e3 * (wall - simulating) / args.budget
+
+
+def fresh_starts(n: int, folder: Path) -> int:
+    """Run ``lftgym workers`` (2 workers, 8 simulations each) on ``n`` fresh SQLite files."""
+    from agents import workers
+
+    failed = 0
+    for i in range(n):
+        url = f"sqlite:///{folder}/fresh-{i}.db"
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            rc = workers.main(["--storage", url, "--study", "s", "--workers", "2", "--budget", "8",
+                               "--env", "lti-8", "--out", str(folder / f"fresh-{i}")])
+        if rc != 0:
+            failed += 1
+            print(f"  start {i} failed:\n{out.getvalue()}")
+    return failed
+
+
+def main(argv=None) -> int:
+    """Run the benchmark and print its table."""
+    single_threaded_blas()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="lti-20", help="problem (agents.problems.make_env spec)")
+    parser.add_argument("--budget", type=int, default=400, help="total simulations (even)")
+    parser.add_argument("--popsize", type=int, default=None, help="CMA-ES population")
+    parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
+    parser.add_argument("--postgres", default=None, help="URL of an empty PostgreSQL database "
+                        "(default: a throwaway server)")
+    parser.add_argument("--fresh-starts", type=int, default=0, help="fresh SQLite starts to run")
+    args = parser.parse_args(argv)
+
+    import agents
+    from agents.problems import make_env
+
+    env = make_env(args.env)
+    agents.make("cmaes", popsize=args.popsize).run(env, min(args.budget, 50), seed=1)  # warm up
+    folder = Path(tempfile.mkdtemp(prefix="bench-storage-"))
+    server = None
+    try:
+        if args.fresh_starts:
+            failed = fresh_starts(args.fresh_starts, folder)
+            print(f"fresh SQLite starts with 2 workers: {args.fresh_starts}, failed: {failed}")
+        memory, overhead = one_process(None, args, env, "m")
+        print(f"{args.env}, {args.budget} simulations; ratios to 1 process in memory "
+              f"({memory:.3f} s); overhead: ms per trial not spent simulating")
+        print(f"{'storage':<11} {'1 process':>10} {'ratio':>6} {'overhead':>8} "
+              f"{'2 workers: search':>18} {'ratio':>6} {'command':>8} {'ratio':>6}")
+        print(f"{'memory':<11} {memory:>9.3f}s {1.0:>6.2f} {overhead:>8.2f}")
+        for kind in args.kinds:
+            if kind == "memory":
+                continue
+            if kind == "postgresql" and args.postgres is None:
+                sys.path.insert(0, str(TESTS))
+                from pg_server import PostgresServer
+
+                server = PostgresServer().start()
+            url = _url(kind, folder, args.postgres, server)
+            one, overhead = one_process(url, args, env, "one")
+            search = two_worker_search(url, args, "search")
+            command = two_worker_command(url, args, "command", folder / f"out-{kind}")
+            print(f"{kind:<11} {one:>9.3f}s {one / memory:>6.2f} {overhead:>8.2f} {search:>17.3f}s "
+                  f"{search / memory:>6.2f} {command:>7.2f}s {command / memory:>6.1f}")
+            if kind == "postgresql":
+                verdict = "met" if search <= 2 * memory else "missed"
+                print(f"target: 2 workers on PostgreSQL within 2x of 1 process in memory: {verdict} "
+                      f"(search {search / memory:.2f}x, whole command {command / memory:.1f}x)")
+    finally:
+        if server is not None:
+            server.stop()
+        shutil.rmtree(folder, ignore_errors=True)
+    return 0
+
+
+def _url(kind: str, folder: Path, postgres: str | None, server) -> str:
+    """A new storage of ``kind``: a new file, ``postgres``, or a new database on ``server``."""
+    if kind == "journal":
+        return f"journal:///{folder}/bench.log"
+    if kind == "sqlite":
+        return f"sqlite:///{folder}/bench.db"
+    return postgres or server.create_database("bench")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,220 @@
+"""Worker processes on one study: PostgreSQL for real, a SIGKILLed worker, journal faults, errors."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+from pg_server import free_port
+from test_agents_doubles import QuadraticEnv
+
+import agents
+from agents import workers
+from agents.base import FalsificationResult
+from agents.cmaes import latest_run, open_storage, run_name, study_trials
+
+TESTS = Path(__file__).resolve().parent
+SLOW_S = 0.03  # seconds per evaluate() of the slow env: long enough to kill a worker mid-run
+
+
+class SlowQuadraticEnv(QuadraticEnv):
+    """The quadratic test env, ``SLOW_S`` seconds per batch (a simulation that takes time)."""
+
+    def evaluate(self, params, *, seed=None, return_info=False):
+        time.sleep(SLOW_S)
+        return super().evaluate(params, seed=seed, return_info=return_info)
+
+
+def make_slow_quadratic() -> SlowQuadraticEnv:
+    """Factory for ``--env test_workers:make_slow_quadratic``."""
+    return SlowQuadraticEnv()
+
+
+def _workers_cmd(url: str, out: Path, *, budget: int, seed: int = 0, env: str = "quadratic"):
+    spec = {"quadratic": "test_agents_doubles:make_quadratic",
+            "slow": "test_workers:make_slow_quadratic"}[env]
+    return [sys.executable, "-m", "agents.workers", "--storage", url, "--study", "w",
+            "--workers", "2", "--env", spec, "--budget", str(budget), "--popsize", "4",
+            "--seed", str(seed), "--out", str(out)]
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent)]),
+                OPENBLAS_NUM_THREADS="1")
+
+
+def _all_trials(url: str) -> list:
+    """Every trial (any state) of every study-run of study ``w``."""
+    storage = open_storage(url)
+    trials = []
+    for k in range(latest_run(storage, "w") + 1):
+        trials += optuna.load_study(study_name=run_name("w", k), storage=storage).get_trials()
+    return trials
+
+
+def _assert_consistent(url: str, param_dim: int) -> list:
+    """The study holds only complete trials, each whole; returns them."""
+    trials = _all_trials(url)
+    assert {t.state for t in trials} == {optuna.trial.TrialState.COMPLETE}
+    for t in trials:
+        assert np.isfinite(t.value) and len(t.user_attrs["x"]) == param_dim
+        assert isinstance(t.user_attrs["generation"], int)
+    for k in range(latest_run(open_storage(url), "w") + 1):  # numbers 0..n-1 in each run
+        numbers = sorted(t.number for t in optuna.load_study(
+            study_name=run_name("w", k), storage=open_storage(url)).trials)
+        assert numbers == list(range(len(numbers)))
+    return trials
+
+
+def test_two_workers_on_postgresql(pg_url, tmp_path):
+    proc = subprocess.run(_workers_cmd(pg_url, tmp_path, budget=14), capture_output=True,
+                          text=True, env=_env(), timeout=300, cwd=TESTS.parent, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    results = [FalsificationResult.load(tmp_path / f"worker-{i}.json") for i in range(2)]
+    assert [r.n_simulations for r in results] == [14, 14]
+    # trials requested = trials stored, all complete, each trial number once in its study-run
+    trials = _assert_consistent(pg_url, QuadraticEnv().param_dim)
+    assert len(trials) == 28
+    np.testing.assert_allclose(sorted(t.value for t in trials),
+                               sorted(np.concatenate([r.objectives for r in results])))
+    assert max(t.value for t in trials) == max(r.best_objective for r in results)
+    assert "28 complete trials (28 simulated by these workers)" in proc.stdout
+
+
+def _children(pid: int) -> list[int]:
+    """The worker processes started by process ``pid`` (multiprocessing's spawned children)."""
+    found = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        for child in Path(f"/proc/{pid}/task/{tid}/children").read_text().split():
+            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+            if b"spawn_main" in cmdline:
+                found.append(int(child))
+    return found
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "journal", "postgresql"])
+def test_sigkilled_worker_leaves_a_consistent_study_that_continues(kind, tmp_path, request):
+    url = {"sqlite": f"sqlite:///{tmp_path}/w.db", "journal": f"journal:///{tmp_path}/w.log",
+           "postgresql": None}[kind] or request.getfixturevalue("pg_url")
+    budget = 48
+    proc = subprocess.Popen(_workers_cmd(url, tmp_path / "a", budget=budget, env="slow"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=_env(), cwd=TESTS.parent)
+    storage, deadline = open_storage(url), time.monotonic() + 120
+    while len(study_trials(storage, "w")) < budget:  # half-way through the budgets: kill one
+        assert proc.poll() is None and time.monotonic() < deadline, "workers ended too early"
+        time.sleep(0.05)
+    victims = _children(proc.pid)
+    assert len(victims) == 2
+    os.kill(max(victims), signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 1, stdout + stderr
+    failed = [line for line in stdout.splitlines() if "failed" in line]
+    assert len(failed) == 1 and failed[0].endswith("failed: killed by signal SIGKILL"), stdout
+    survivor = 1 - int(failed[0].split()[1])
+    kept = FalsificationResult.load(tmp_path / "a" / f"worker-{survivor}.json")
+    assert kept.n_simulations == budget
+    assert f"worker {survivor}: {budget} simulations" in stdout and stderr == ""
+    # nothing RUNNING, nothing half-written; the survivor's simulations are all stored
+    trials = _assert_consistent(url, QuadraticEnv().param_dim)
+    before = len(trials)
+    assert budget <= before < 2 * budget
+    stored = sorted(t.value for t in trials)
+    assert all(np.isclose(stored, v).any() for v in kept.objectives)
+    # running a worker again (what each worker process runs) continues the same study
+    again = agents.make("cmaes", storage=url, study_name="w", popsize=4).run(
+        QuadraticEnv(), 16, seed=10)
+    assert again.extras["resumed_trials"] == before
+    after = _assert_consistent(url, QuadraticEnv().param_dim)
+    assert len(after) == before + 16
+    assert again.extras["runs"][0] == latest_run(open_storage(url), "w") - len(
+        again.extras["runs"]) + 1  # it went on from the newest run, not from run 0
+    # no run was started over: run 0 has one start point, and no run has two
+    runs = latest_run(open_storage(url), "w") + 1
+    starts = optuna.load_study(study_name="w", storage=open_storage(url)).get_trials()
+    assert [t.user_attrs["generation"] for t in starts].count(-1) == 1
+    assert sum(t.user_attrs["generation"] == -1 for t in after) <= runs
+
+
+def test_torn_last_journal_line_is_cut_by_the_next_write(tmp_path):
+    from optuna.storages.journal import JournalFileBackend
+
+    path = tmp_path / "s.log"
+    url = f"journal:///{path}"
+    env = QuadraticEnv()
+    agents.make("cmaes", storage=url, study_name="s", restarts=False).run(env, 10, seed=0)
+    with open(path, "ab") as f:  # a writer killed half-way through its line
+        f.write(b'{"op_code":6,"worker_id":"dead","study_id":0,"datetime_st')
+    assert len(study_trials(open_storage(url), "s")) == 10  # readable while it is the last line
+    second = agents.make("cmaes", storage=url, study_name="s", restarts=False).run(env, 10, seed=1)
+    assert second.extras["resumed_trials"] == 10
+    assert path.read_bytes().endswith(b"\n") and b'"dead"' not in path.read_bytes()
+    plain = optuna.storages.JournalStorage(JournalFileBackend(str(path)))  # Optuna's own reader
+    trials = study_trials(plain, "s")
+    assert sorted(t.number for t in trials) == list(range(20))
+
+
+def test_journal_lock_of_a_killed_writer_is_not_waited_for(tmp_path):
+    path = tmp_path / "s.log"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", ("import time; from agents.cmaes import _flock\n"
+                                f"with _flock({str(path) + '.flock'!r}):\n"
+                                "    print('held', flush=True); time.sleep(600)")],
+        stdout=subprocess.PIPE, text=True, env=_env(), cwd=TESTS.parent)
+    assert holder.stdout.readline().strip() == "held"
+    holder.kill()
+    holder.wait(timeout=30)
+    start = time.monotonic()
+    agents.make("cmaes", storage=f"journal:///{path}", study_name="s").run(QuadraticEnv(), 5, seed=0)
+    assert time.monotonic() - start < 10  # Optuna's lock files would make it wait 30 s
+    assert len(study_trials(open_storage(f"journal:///{path}"), "s")) == 5
+
+
+@pytest.mark.parametrize("url, message", [
+    ("nowhere", "unknown storage URL 'nowhere'"),
+    ("sqlite:////no/such/folder/s.db", "cannot open storage sqlite:////no/such/folder/s.db"),
+    ("foo://host/db", "unknown database kind"),
+    ("postgresql://u:secret@127.0.0.1:notaport/db", "cannot parse storage URL"),
+    ("postgresql://u:secret@127.0.0.1:{port}/db", "Connection refused"),
+    ("journal:///no/such/folder/s.log", "folder of journal file /no/such/folder/s.log"),
+])
+def test_storage_errors_are_one_line(url, message, capsys, tmp_path):
+    url = url.format(port=free_port())
+    assert workers.main(["--storage", url, "--study", "s", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and message in err, err
+    assert "secret" not in err
+
+
+def test_missing_postgresql_driver_says_what_to_install(monkeypatch, capsys, tmp_path):
+    monkeypatch.setitem(sys.modules, "psycopg", None)  # as if psycopg were not installed
+    url = f"postgresql://postgres@127.0.0.1:{free_port()}/db"
+    assert workers.main(["--storage", url, "--study", "s", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "driver is missing" in err and "lftgym[postgres]" in err
+
+
+def test_worker_rides_out_a_postgresql_restart(postgres, pg_url):
+    import threading
+
+    storage, results = open_storage(pg_url), []  # the tables, before the worker (as the parent)
+    worker = threading.Thread(target=lambda: results.append(agents.make(
+        "cmaes", storage=pg_url, study_name="r", popsize=4).run(SlowQuadraticEnv(), 40, seed=0)))
+    worker.start()
+    deadline = time.monotonic() + 120
+    while len(study_trials(storage, "r")) < 8 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    # down for longer than Optuna's own retries of a trial's creation last (5 tries, < 8 s)
+    postgres.restart(down_s=10.0)
+    worker.join(timeout=180)
+    assert results and results[0].n_simulations == 40
+    trials = study_trials(open_storage(pg_url), "r")
+    assert len(trials) == 40
+    np.testing.assert_allclose(sorted(t.value for t in trials), sorted(results[0].objectives))
