@@ -23,6 +23,9 @@ _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "td3": ("agents.rl", "RLAgent", {"algo": "td3"}),
     "psy-uniform": ("agents.psytaliro", "PsyTaliro", {"optimizer": "uniform-random"}),
     "psy-annealing": ("agents.psytaliro", "PsyTaliro", {"optimizer": "dual-annealing"}),
+    "power": ("agents.power", "PowerIteration", {}),
+    "gradient": ("agents.gradient", "GradientAscent", {}),
+    "seeded": ("agents.seeding", "Seeded", {}),
 }
 
 NAMES: tuple[str, ...] = tuple(_REGISTRY)
@@ -36,7 +39,8 @@ def make(name: str, **settings) -> Agent:
     name : str
         One of :data:`NAMES`: ``monte-carlo``, ``quasi-random``, ``cmaes``, ``staliro-sa``,
         ``staliro-ce``, ``ppo``, ``sac``, ``td3``; with the optional extra ``psytaliro``:
-        ``psy-uniform``, ``psy-annealing``.
+        ``psy-uniform``, ``psy-annealing``; on envs with exact gradients: ``power``,
+        ``gradient``; and ``seeded`` (any agent started from a model's worst case).
     **settings
         Keyword arguments of the agent's constructor.
     """

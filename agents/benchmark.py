@@ -7,9 +7,14 @@ best value any run found):
 
 - the best objective after each simulation (curves: median and range over seeds, PNG);
 - the fraction of the best known value reached (median and worst seed);
-- simulations to reach 95% and 99% of it (median over seeds; "never" if most seeds do not);
+- simulations to reach 95%, 99% and 99.9% of it (median over seeds; "never" if most seeds do not);
 - the falsification rate: seeds whose best reaches ``--threshold-fraction`` of the best known value;
 - wall time per run.
+
+The structure-exploiting agents (``power``, ``gradient``, ``seeded``; rows skipped on problems
+whose env has no adjoint or no seeding model) are charged in the same unit: an adjoint counts as
+the pair's ``gradient_cost - 1`` simulations (``benchmarks/bench_gradients.py`` measures it), so
+their curves against simulations compare with the black-box agents'.
 
 On a shared machine run it with ``OPENBLAS_NUM_THREADS=1``: multi-threaded BLAS on busy cores
 slows the small linear algebra of CMA-ES (e.g. a 140 x 140 ``eigh``) by up to ~100x.
@@ -20,6 +25,8 @@ Examples::
 
     python -m agents.benchmark --quick
     python -m agents.benchmark --problems lti-20 --agents cmaes monte-carlo --seeds 10 --budget 400
+    python -m agents.benchmark --problems lti-20 lti-24 lti-40 --agents power gradient \
+        seeded:agent=cmaes cmaes --seeds 10 --budget 50
 """
 
 from __future__ import annotations
@@ -37,11 +44,29 @@ import numpy as np
 from agents import NAMES, make
 from agents._cli import run_cli
 from agents.problems import PROBLEMS, problem
+from lftgym._cli import run_command, writable_folder
 from lftgym.errors import ConfigError
 
 DEFAULT_AGENTS = ("monte-carlo", "quasi-random", "cmaes", "staliro-sa", "staliro-ce", "ppo", "sac",
-                  "psy-uniform", "psy-annealing")
+                  "psy-uniform", "psy-annealing", "power", "gradient", "seeded:agent=cmaes")
 STALIRO = ("staliro-sa", "staliro-ce")
+#: agents that need the env's exact gradients (lftgym.envs.gradients); rows skipped elsewhere
+GRADIENT_AGENTS = ("power", "gradient")
+
+
+def agent_unsupported(prob, env, agent_name: str, settings: dict) -> str | None:
+    """Why the agent cannot run on this problem (no adjoint, no seeding model), or None."""
+    from lftgym.envs.gradients import check_gradients
+
+    inner = settings.get("agent", "cmaes") if agent_name == "seeded" else agent_name
+    if agent_name == "seeded" and "model" not in settings and prob.seed_model is None:
+        return "the problem has no seeding model"
+    if inner in GRADIENT_AGENTS:
+        try:
+            check_gradients(env)
+        except ConfigError as exc:
+            return str(exc)
+    return None
 
 
 def parse_agent(spec: str) -> tuple[str, dict]:
@@ -80,6 +105,12 @@ def run_problem(prob, env, agent_specs: list[str], seeds: list[int], budget: int
     runs = []
     for spec in agent_specs:
         agent_name, settings = parse_agent(spec)
+        why = agent_unsupported(prob, env, agent_name, settings)
+        if why is not None:
+            log(f"  {name:10s} skipping {spec}: {why}")
+            continue
+        if agent_name == "seeded" and "model" not in settings:
+            settings["model"] = prob.seed_model()
         budgets = [budget] + ([budget * scale] if agent_name in scaled and scale > 1 else [])
         for b in budgets:
             label = spec + (f" x{scale}" if b != budget else "")
@@ -127,6 +158,7 @@ def summarise(block: dict) -> list[dict]:
             "best_fraction": float(frac.max()),
             "sims_to_95": _median_sims([sims_to(c, 0.95 * known) for c in curves]),
             "sims_to_99": _median_sims([sims_to(c, 0.99 * known) for c in curves]),
+            "sims_to_999": _median_sims([sims_to(c, 0.999 * known) for c in curves]),
             "falsification_rate": float(np.mean([c[-1] >= thr for c in curves])),
             "median_wall_s": float(np.median([r["wall_s"] for r in runs])),
             "training_sims": int(np.median([r["n_training"] for r in runs])),
@@ -139,15 +171,17 @@ def markdown(rows: list[dict], blocks: list[dict]) -> str:
     out = []
     for block in blocks:
         ref = (f"exact gain {block['exact']:.6g}" if block["exact"] is not None
-               else f"best found {block['best_known']:.6g} (no exact answer)")
+               else f"best found {block['best_known']:.6g} (no exact answer: the best value any "
+                    "agent found in this run)")
         out += [f"### {block['problem']}: {block['description']}", "",
                 f"Reference: {ref}; falsification threshold {block['threshold']:.6g}.", "",
                 "| agent | budget | seeds | median best/ref | worst | sims to 95% | sims to 99% "
-                "| falsified | median wall (s) | training sims |",
-                "|---|---|---|---|---|---|---|---|---|---|"]
+                "| sims to 99.9% | falsified | median wall (s) | training sims |",
+                "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in (r for r in rows if r["problem"] == block["problem"]):
             out.append(f"| {r['agent']} | {r['budget']} | {r['seeds']} | {r['median_fraction']:.4f} "
                        f"| {r['worst_fraction']:.4f} | {r['sims_to_95']} | {r['sims_to_99']} "
+                       f"| {r['sims_to_999']} "
                        f"| {r['falsification_rate']:.0%} | {r['median_wall_s']:.2f} "
                        f"| {r['training_sims']} |")
         out.append("")
@@ -247,7 +281,23 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
+    """Run the benchmark (see the module docstring); returns the exit status.
+
+    The output folder is checked before the first run; the outputs are rewritten after each
+    problem, so Ctrl-C keeps the problems completed.
+    """
     args = parse_args(argv)
+    done: list[str] = []
+
+    def saved() -> str:
+        return (f"the results of {', '.join(done)} are in {args.out}/" if done else
+                f"nothing was saved (the outputs in {args.out}/ are written after each problem)")
+
+    return run_command(lambda: _benchmark(args, done), interrupted=saved)
+
+
+def _benchmark(args: argparse.Namespace, done: list[str]) -> int:
+    out = writable_folder(args.out)
     import torch
 
     torch.set_num_threads(1)
@@ -263,7 +313,8 @@ def main(argv=None) -> int:
         print(f"problem {name}")
         blocks.append(run_problem(prob, env, agents, list(range(args.seeds)), args.budget,
                                   set(args.scaled), args.scale, args.threshold_fraction))
-        table = write_outputs(blocks, Path(args.out))  # after each problem: partial runs keep results
+        table = write_outputs(blocks, out)  # after each problem: partial runs keep results
+        done.append(name)
     if not blocks:
         print("no problem could be run", file=sys.stderr)
         return 1

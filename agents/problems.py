@@ -4,10 +4,14 @@ Problems (:func:`problem`):
 
 - ``lti-P``: an LTI pair with an exact answer (:func:`lftgym.envs.exact_gain`), P searched
   parameters (two disturbance channels, P / 2 segments of 10 samples, P even): a lightly damped
-  three-mode reference against a two-mode model with shifted frequencies and damping;
+  three-mode reference against a two-mode model with shifted frequencies and damping; its
+  seeding model (:func:`lti_seed_model`) is the same error map with 3 % modal errors;
 - ``pendulum``, ``duffing``: a small nonlinear system against its linearisation (``ErrorGain``
   with ``pair="small"``);
-- ``uas``: the UAS closed loop against the linearised EOM (``ErrorGain`` default);
+- ``uas``: the UAS ErrorGain problem of issue 13: the nonlinear closed loop against the loop the
+  IQC analysis sees (``kind="iqc"``), the normalised d (18 channels) searched over 60 s (12
+  segments of 250 samples), the envelope as a constraint; ``uas-gain``: the nonlinear loop's own
+  d -> x_bar gain (the sandwich's lower bound); both seeded by the linear closed loop;
 - ``coverage``: the ``Coverage`` env.
 
 :func:`make_env` also accepts a registered Gymnasium id (``lftgym/ErrorGain-v0``) or a
@@ -27,7 +31,7 @@ from scipy.linalg import block_diag
 from lftgym.errors import ConfigError
 from lftgym.statespace import zoh
 
-PROBLEMS = ("lti-8", "lti-20", "lti-40", "pendulum", "duffing", "uas", "coverage")
+PROBLEMS = ("lti-8", "lti-20", "lti-40", "pendulum", "duffing", "uas", "uas-gain", "coverage")
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,8 @@ class Problem:
     make: Callable[[], object]
     exact: bool
     description: str
+    #: a known linear model of the env's map d -> delta y for model seeding (agents.seeding)
+    seed_model: Callable[[], object] | None = None
 
     def exact_gain(self, env) -> float | None:
         """The exact supremum of the objective where one is known, else None."""
@@ -71,6 +77,30 @@ def lti_pair(seed: int = 0, *, dt: float = 0.1):
     return reference, model
 
 
+def lti_seed_model(seed: int = 0, *, dt: float = 0.1, error: float = 0.03):
+    """A known but imperfect linear model of the LTI benchmark's error map d -> delta y.
+
+    The error system of :func:`lti_pair` rebuilt with every modal frequency and damping of the
+    reference and model off by the relative ``error`` (as an identified model would be); a
+    discrete StateSpace for model seeding (:mod:`agents.seeding`).
+    """
+    from lftgym.envs.pairs import LTIPair
+
+    freqs, damping = np.array([0.8, 1.9, 3.5]) * (1 + error), np.array([0.08, 0.15, 0.25]) * (1 - error)
+    reference = _modes(freqs, damping, np.random.default_rng(seed), 2, 2, dt)
+    A, B, C, D = _modes(freqs * 1.08, damping * 1.5, np.random.default_rng(seed), 2, 2, dt)
+    return LTIPair(reference, (A[:4, :4], B[:4], C[:, :4], D)).error_system()
+
+
+def uas_seed_model():
+    """The UAS loop's linear closed loop at trim, d (18, normalised) -> x_bar (12), dt 0.02: the
+    LFT's nominal part. It models the ``uas-gain`` map; for the ``uas`` error pair (whose loops
+    share this linearisation) its worst case is a start that drives the loops far from trim."""
+    from lftgym.systems.uas.closed_loop import ClosedLoop
+
+    return ClosedLoop().linear_closed_loop()
+
+
 def _lti(params: int):
     if params < 2 or params % 2:
         raise ConfigError(f"lti-P needs an even number of parameters P >= 2, got {params}")
@@ -82,7 +112,8 @@ def _lti(params: int):
         return lti_error_gain(reference, model, n_segments=params // 2, segment_steps=10)
 
     return Problem(f"lti-{params}", make, True,
-                   f"LTI pair (3 vs 2 modes), 2 channels x {params // 2} segments, exact answer")
+                   f"LTI pair (3 vs 2 modes), 2 channels x {params // 2} segments, exact answer",
+                   lti_seed_model)
 
 
 def problem(name: str) -> Problem:
@@ -97,13 +128,18 @@ def problem(name: str) -> Problem:
             return ErrorGain(pair="small", system=name, n_segments=10, segment_steps=10)
 
         return Problem(name, make, False, f"{name} against its linearisation, 10 segments")
-    if name == "uas":
+    if name in ("uas", "uas-gain"):
+        kind = "iqc" if name == "uas" else "gain"
+
         def make():
             from lftgym.envs import ErrorGain
 
-            return ErrorGain(pair="uas")
+            return ErrorGain(pair="uas", kind=kind, n_segments=12, segment_steps=250)
 
-        return Problem(name, make, False, "UAS closed loop against the linearised EOM (ErrorGain)")
+        what = ("UAS closed loop against the loop the IQC sees (normalised d, 18 channels, 60 s, "
+                "envelope as a constraint)" if kind == "iqc" else
+                "UAS closed loop's own gain d -> x_bar (normalised d, 60 s, envelope as a constraint)")
+        return Problem(name, make, False, what, uas_seed_model)
     if name == "coverage":
         def make():
             from lftgym.envs import Coverage

@@ -12,7 +12,7 @@ from test_agents_doubles import QuadraticEnv
 
 import agents
 from agents import benchmark, train
-from agents.problems import lti_pair, make_env, problem
+from agents.problems import Problem, lti_pair, make_env, problem
 from lftgym.errors import ConfigError
 
 
@@ -110,3 +110,26 @@ def test_psytaliro_missing_gives_install_hint(monkeypatch):
     with pytest.raises(ConfigError, match=r"lftgym\[psytaliro\]"):
         agents.make("psy-uniform")
     assert benchmark.available_agents(["cmaes", "psy-uniform"], log=lambda m: None) == ["cmaes"]
+
+
+def test_benchmark_rows_of_the_structure_exploiting_agents(tmp_path, capsys):
+    rc = benchmark.main(["--problems", "lti-8", "--agents", "power", "gradient:starts=1",
+                         "seeded:agent=monte-carlo", "--scaled", "--seeds", "2", "--budget", "20",
+                         "--out", str(tmp_path)])
+    assert rc == 0
+    data = json.loads((tmp_path / "results.json").read_text())
+    rows = {r["agent"]: r for r in data["summary"]}
+    assert set(rows) == {"power", "gradient:starts=1", "seeded:agent=monte-carlo"}
+    assert rows["power"]["median_fraction"] >= 0.999 and rows["power"]["sims_to_999"] != "never"
+    for run in data["problems"][0]["runs"]:
+        assert run["n_simulations"] <= 20 and run["best"] <= data["problems"][0]["exact"] * (1 + 1e-9)
+    assert "| power | 20 | 2 | 1.0000 |" in capsys.readouterr().out
+
+
+def test_agents_without_what_they_need_are_skipped_with_a_reason():
+    quad = Problem("quad", QuadraticEnv, False, "quadratic")
+    assert "no exact gradient" in benchmark.agent_unsupported(quad, QuadraticEnv(), "power", {})
+    assert benchmark.agent_unsupported(quad, QuadraticEnv(), "seeded", {}) == "the problem has no seeding model"
+    assert benchmark.agent_unsupported(quad, QuadraticEnv(), "cmaes", {}) is None
+    lti = problem("lti-8")
+    assert benchmark.agent_unsupported(lti, lti.make(), "seeded", {"agent": "power"}) is None

@@ -247,3 +247,14 @@ def test_exact_gain_of_the_linear_loop_in_the_uas_parametrisation(loops):
     lam = eigh(F.T @ F, L.T @ L, eigvals_only=True)[-1]
     assert gain == pytest.approx(np.sqrt(lam), rel=1e-8)
     assert env.evaluate(best)[0] == pytest.approx(gain, rel=1e-9)
+
+
+def test_uas_rows_do_not_depend_on_the_rest_of_the_batch():
+    # a row that leaves H early makes the others run as a subset; their values must not change
+    short = dict(n_segments=3, segment_steps=10)
+    wide = {n: (5 * lo, 5 * hi) for n, (lo, hi) in ErrorGain(**short).pair.default_bounds.items()}
+    env = ErrorGain(kind="iqc", signals=wide, **short)
+    p = np.random.default_rng(0).uniform(-1, 1, (2, env.param_dim)) * np.array([[1.0], [0.2]])
+    _, infos = env.evaluate(p, return_info=True)
+    assert infos[0]["invalid"] == "left_envelope" and infos[1]["invalid"] is None
+    assert env.evaluate(p)[1] == pytest.approx(env.evaluate(p[1])[0], rel=1e-12)

@@ -63,7 +63,8 @@ class PairTrajectory:
 
     ``d`` (batch, N, nd) the input, ``dy`` (batch, N, ny) the output error, ``states`` what the
     adjoint needs (e.g. the per-sample states, or None), ``diverged`` and ``left_envelope``
-    (batch,) flags, ``noise`` the unsearched randomness used.
+    (batch,) flags, ``noise`` the unsearched randomness used; ``valid`` (batch, N), where the
+    pair marks a valid prefix (then ``d`` and ``dy`` are zero after it), else None.
     """
 
     d: np.ndarray
@@ -72,6 +73,7 @@ class PairTrajectory:
     diverged: np.ndarray
     left_envelope: np.ndarray
     noise: Any = None
+    valid: np.ndarray | None = None
 
 
 class ErrorPair(ABC):

@@ -238,28 +238,38 @@ class UASPair(ErrorPair):
             state["mod"] = self.model.initial_state(batch)
         return state
 
-    def _run(self, loop, state, d):
-        steps = d.shape[1]
-        return loop.advance(state, steps=steps, fpa=self._trim_fpa, heading=0.0, steady_wind=d[:, :, :3],
-                            turbulence_noise=d[:, :, 3:6], sensor_noise=d[:, :, 6:])
+    def _run(self, loop, state, d, start: int):
+        return loop.advance(dataclasses.replace(state, step=start), steps=d.shape[1], fpa=self._trim_fpa,
+                            heading=0.0, steady_wind=d[:, :, :3], turbulence_noise=d[:, :, 3:6],
+                            sensor_noise=d[:, :, 6:])
+
+    def validity(self, xs, us) -> tuple[np.ndarray, np.ndarray]:
+        """The valid prefix (batch, steps) and why it ended (batch,), from the sampled ``x_bar`` and
+        ``u_bar`` of the reference loop (``xs[0], us[0]``) and of the model loop (``xs[1], us[1]``,
+        if any): finite, the reference inside H, the model's scheduling inside its bounds."""
+        z = uas_absolute(self.reference, xs[0], us[0], self._cols)
+        inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
+        finite = np.logical_and.reduce([np.all(np.isfinite(x), axis=2) for x in xs])
+        checks = [("diverged", finite), ("left_envelope", inside)]
+        if self._bounds is not None:
+            rho = self._rho(xs[1], us[1])
+            checks.append(("scheduling", np.all((rho >= self._bounds[0]) & (rho <= self._bounds[1]), axis=2)))
+        return first_invalid(checks)
 
     def advance(self, state, signals, start, noise):
-        ref_state, ref_seg = self._run(self.reference, state["ref"], signals)
-        z = uas_absolute(self.reference, ref_seg.x_bar, ref_seg.u_bar, self._cols)
-        inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
-        finite = np.all(np.isfinite(ref_seg.x_bar), axis=2)
+        ref_state, ref_seg = self._run(self.reference, state["ref"], signals, start)
         new_state, dy, diverged = {"ref": ref_state}, ref_seg.x_bar, ref_seg.diverged
-        checks = [("diverged", finite), ("left_envelope", inside)]
+        xs, us = [ref_seg.x_bar], [ref_seg.u_bar]
         if self.model is not None:
-            mod_state, mod_seg = self._run(self.model, state["mod"], signals)
+            mod_state, mod_seg = self._run(self.model, state["mod"], signals, start)
             new_state["mod"], dy = mod_state, ref_seg.x_bar - mod_seg.x_bar
             diverged = diverged | mod_seg.diverged
-            checks[0] = ("diverged", finite & np.all(np.isfinite(mod_seg.x_bar), axis=2))
-            if self._bounds is not None:
-                rho = self._rho(mod_seg.x_bar, mod_seg.u_bar)
-                checks.append(("scheduling", np.all((rho >= self._bounds[0]) & (rho <= self._bounds[1]), axis=2)))
-        valid, reason = first_invalid(checks)
-        return new_state, PairSegment(dy, signals, diverged & valid[:, -1], ~inside.all(axis=1), valid, reason)
+            xs.append(mod_seg.x_bar)
+            us.append(mod_seg.u_bar)
+        valid, reason = self.validity(xs, us)
+        z = uas_absolute(self.reference, ref_seg.x_bar, ref_seg.u_bar, self._cols)
+        left = ~np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=(1, 2))
+        return new_state, PairSegment(dy, signals, diverged & valid[:, -1], left, valid, reason)
 
     def observe(self, state):
         cols, trim = self._cols[self._states], self.reference.trim.x
