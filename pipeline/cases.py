@@ -31,6 +31,7 @@ from lftgym.envs.pairs import SmallSystemPair
 from lftgym.errors import ConfigError
 from lftgym.integrate import rk4_step
 from lftgym.lft import LFT
+from lftgym.linearize import linearize
 from lftgym.polylpv import PolyLPV
 from lftgym.system import NonlinearSystem
 from lftgym.systems.small import SmallSystem
@@ -180,6 +181,11 @@ class Case(ABC):
         """The disturbance's channels, units and gains per group (None: d is the input, unscaled)."""
         return None
 
+    def seed_model(self):
+        """A linear model of the falsified maps (d -> performance output) for model seeding: the
+        discrete linearisation at the operating point."""
+        return linearize(self.system, self.x0, self.u0).discretize(self.dt)
+
     performance_outputs: int
 
     @abstractmethod
@@ -269,6 +275,10 @@ class UASCase(Case):
             raise ConfigError(f"error_gain.signals {unknown} are not channels of the UAS disturbance {names}")
         return ErrorGain(pair=pair, signals=pair.box(chosen), noise_seed=cfg.seed,
                          **segmentation(cfg, self.dt, horizon_s=60.0, segment_s=5.0))
+
+    def seed_model(self):
+        """The linear closed loop at trim, d (normalised) -> x_bar: the LFT's nominal part."""
+        return self.loop.linear_closed_loop()
 
     def disturbance(self) -> dict[str, Any]:
         """The normalised disturbance d: channels, units, the per-sample scale of the physical

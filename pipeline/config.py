@@ -154,8 +154,14 @@ class ChoiceConfig:
 class ErrorGainConfig:
     """The Delta_E bound (eq. (14)): falsification with ErrorGain, Monte Carlo at the same budget."""
 
-    agent: str = "cmaes"
-    budget: int = 256
+    agent: str = "power"
+    """The falsifier: "power" (the power iteration for the l2 gain with the adjoint of the
+    simulator, :mod:`agents.power`), or any registered agent ("cmaes", "gradient", ...)."""
+    model_seed: bool = True
+    """Start the agent from the worst case of the linear loop at trim (the LFT's nominal part;
+    :mod:`agents.seeding`), computed on that model and charged one simulation."""
+    budget: int = 128
+    """Simulations per search (one adjoint of the UAS loops is charged 10), the same for Monte Carlo."""
     monte_carlo: bool = True
     horizon_s: float | None = None
     """Horizon of one run (s); None: 60 s for the UAS (more than five times the linear loop's
@@ -171,7 +177,7 @@ class ErrorGainConfig:
     """UAS error pairs: "iqc" (the model loop the IQC analysis sees; its bound is the IQC's
     Delta_E) and "eom" (only the EOM differs; finding (ii) is judged on it). Both by default."""
     seed: int = 0
-    sandwich_budget: int = 256
+    sandwich_budget: int = 128
     """Budget of the falsification of the nonlinear closed loop's gain ||x_bar|| / ||d||."""
     workers: int = 2
     """Searches (one per m, and the sandwich) run at once in child processes; not part of the

@@ -400,7 +400,8 @@ def _table_ii(res: dict) -> list[str]:
     for m in sorted(errors):
         for pair in _pairs(errors):
             e = errors[m][pair]
-            agent = e["agent"]
+            agent = e["agent"] + (" started from the worst case of the linear loop at trim (model seeding)"
+                                  if e.get("model_seed") else "")
             same = f" (= {e['same_as']})" if e.get("same_as") else ""
             L.append(f"| {m} | {res['models'][m]['delta_size']} | {pair}{same} | {_g(e['agent_bound'])} "
                      f"| {_g(e.get('mc_bound'))} | {e['budget']} | {_invalid_text(e.get('agent_invalid'))} / "
@@ -438,7 +439,7 @@ def _sandwich(res: dict, found: dict) -> list[str]:
                 f" ({_invalid_text(invalid)} of them cut short, counted up to their last valid sample)")
     z = _output(res)
     L = [f"## Sandwich: the nonlinear loop's gain from d to {z}", "",
-         f"{s['agent']} searched d{horizon} in {s['n_simulations']} simulations{excluded} and found the "
+         f"{s['agent']}{' (model-seeded)' if s.get('model_seed') else ''} searched d{horizon} in {s['n_simulations']} simulations{excluded} and found the "
          f"ratio ||{z}|| / ||d|| = {_g(s['gain'])}: a lower bound of the nonlinear loop's gain. The IQC gamma "
          "with Delta_E is an upper bound, so the true gain lies between the two.", ""]
     if item["ratio"]:

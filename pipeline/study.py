@@ -356,11 +356,15 @@ class Study:
         bounds = _trajectory_bounds(runs, of_z, lft.block_names, self.config.iqc.margin)
         return {"lft": lft, "env_model": env_model, "bounds": bounds, "key": key}
 
-    def _run_agent(self, env, name: str, budget: int, seed: int) -> dict:
-        """One falsification run: best (over valid prefixes), curve, and the runs cut short by reason."""
+    def _run_agent(self, env, name: str, budget: int, seed: int, model=None) -> dict:
+        """One falsification run: best (over valid prefixes), curve, and the runs cut short by reason.
+
+        With a linear ``model`` of the env's map, the agent starts from the model's worst case
+        (``agents.make("seeded", agent=name, model=model)``)."""
         import agents
         start = time.perf_counter()
-        result = agents.make(name).run(env, budget, seed=seed)
+        agent = agents.make(name) if model is None else agents.make("seeded", agent=name, model=model)
+        result = agent.run(env, budget, seed=seed)
         reasons = [e.info.get("invalid") for e in result.evaluations]
         invalid = {r: sum(x == r for x in reasons) for r in ("left_envelope", "scheduling", "diverged")}
         return {"best": result.best_objective, "curve": result.curve.tolist(), "n_simulations": result.n_simulations,
@@ -384,11 +388,13 @@ class Study:
                 out[kind] = {**out[case.pair_kinds[0]], "same_as": case.pair_kinds[0]}
                 continue
             env = case.error_env(model["env_model"], c, kind=kind, scheduling_bounds=limits)
-            entry = {"agent": c.agent, "budget": c.budget, "horizon_s": env.horizon * case.dt}
+            entry = {"agent": c.agent, "model_seed": c.model_seed, "budget": c.budget,
+                     "horizon_s": env.horizon * case.dt}
+            seed_model = case.seed_model() if c.model_seed else None
             for prefix, name in (("agent", c.agent), ("mc", "monte-carlo" if c.monte_carlo else None)):
                 if name is None:
                     continue
-                run = self._run_agent(env, name, c.budget, c.seed)
+                run = self._run_agent(env, name, c.budget, c.seed, seed_model if prefix == "agent" else None)
                 entry.update({f"{prefix}_bound": run["best"], f"{prefix}_curve": run["curve"],
                               f"{prefix}_seconds": run["seconds"], f"{prefix}_simulations": run["n_simulations"],
                               f"{prefix}_invalid": run["invalid"]})
@@ -401,8 +407,9 @@ class Study:
         """The falsified lower bound of the nonlinear loop's own gain from d to its output."""
         c = self.config.error_gain
         env = case.gain_env(c)
-        res = self._run_agent(env, c.agent, c.sandwich_budget, c.seed)
+        res = self._run_agent(env, c.agent, c.sandwich_budget, c.seed, case.seed_model() if c.model_seed else None)
         return {"gain": res["best"], "curve": res["curve"], "seconds": res["seconds"], "agent": c.agent,
+                "model_seed": c.model_seed,
                 "n_simulations": res["n_simulations"], "invalid": res["invalid"],
                 "horizon_s": env.horizon * case.dt}
 

@@ -25,7 +25,7 @@ from pipeline.study import Study
 TINY = {"pnlss": {"samples": 200},
         "coverage": {"budget": 12, "database": 12, "n_segments": 2, "segment_steps": 20},
         "cfnn": {"ms": [1], "epochs": 1, "patience": 1, "batch_size": 32},
-        "error_gain": {"budget": 6, "sandwich_budget": 6, "horizon_s": 2.0, "segment_s": 1.0},
+        "error_gain": {"budget": 16, "sandwich_budget": 16, "horizon_s": 2.0, "segment_s": 1.0},
         "iqc": {"ms": None, "method": "frequency", "timeout_s": 60.0}}
 
 
@@ -74,7 +74,7 @@ def test_report_structure_and_numbers(quick_run):
     for m in map(str, report["choice"]["chosen"]):
         assert report["error_gain"][m]["eom"]["same_as"] == "iqc"        # open loop: one pair
         e = report["error_gain"][m]["iqc"]
-        assert e["agent_simulations"] == e["mc_simulations"] == 6
+        assert e["mc_simulations"] == 16 and 8 <= e["agent_simulations"] <= 16   # power: whole iterations
         assert e["agent_bound"] == max(e["agent_curve"])
         assert e["horizon_s"] == pytest.approx(2.0) and e["agent_invalid"]["total"] >= 0
     for name in ("report.md", "falsification.png", "gamma.png", "coverage.png", "cfnn_loss.png"):
