@@ -16,12 +16,21 @@ Usage::
     python benchmarks/bench_iqc.py --cases case --timeout 600
     python benchmarks/bench_iqc.py --methods kyp frequency --solvers CLARABEL SCS
     python benchmarks/bench_iqc.py --sizes --cases tiny small medium large case
+    git worktree add /tmp/old_tree <commit>             # then, old and new in the same sitting:
+    python benchmarks/bench_iqc.py --solvers IPM --methods frequency --cases case --old /tmp/old_tree
+
+With ``--old`` every solve runs twice, with this tree and with the old one (its own
+``benchmarks/bench_iqc.py`` and its ``pipeline`` first on PYTHONPATH), and a line ``ratio`` gives
+old / new of the total wall time and of the user CPU time of the solve's subprocess (the better
+measure on a shared machine).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import subprocess
 import sys
 import time
@@ -91,8 +100,6 @@ def combinations(methods: list[str], solvers: list[str]) -> list[tuple[str, str]
 
 
 def _limit_memory(gb: float) -> None:
-    import resource
-
     limit = int(gb * 2 ** 30)
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
@@ -107,6 +114,8 @@ def main() -> None:
     ap.add_argument("--max-memory-gb", type=float, default=6.0,
                     help="address-space limit of each solve's subprocess (the machine is shared)")
     ap.add_argument("--sizes", action="store_true", help="only print the SDP sizes of the cases")
+    ap.add_argument("--old", metavar="TREE", help="also run every solve with the checkout at TREE "
+                    "(e.g. a git worktree of an earlier commit) and print old / new")
     ap.add_argument("--one", nargs=3, metavar=("CASE", "SOLVER", "METHOD"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.sizes:
@@ -122,25 +131,46 @@ def main() -> None:
     print("-" * len(head))
     for name in args.cases:
         for method, solver in combinations(args.methods, args.solvers):
-            cmd = [sys.executable, __file__, "--one", name, solver, method]
-            t0 = time.perf_counter()
-            try:
-                out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
-                                     preexec_fn=lambda: _limit_memory(args.max_memory_gb))
-                r = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
-                err = "" if r else (f"crashed: signal {-out.returncode} (memory limit "
-                                    f"{args.max_memory_gb:g} GB?)" if out.returncode < 0 else
-                                    (out.stderr.strip().splitlines() or ["?"])[-1][:70])
-            except subprocess.TimeoutExpired:
-                r, err = None, f"not finished within {args.timeout:.0f} s"
-            if r is None:
-                print(f"{name:7s} {method:9s} {solver:8s} {'':>4s} {'':>6s} {'':>7s} {'':>8s} {'':>8s} "
-                      f"{time.perf_counter() - t0:8.1f} {'-':>10s}  {err}", flush=True)
-                continue
-            gamma = f"{r['gamma']:.6f}" if r["gamma"] is not None else "None"
-            print(f"{name:7s} {method:9s} {solver:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
-                  f"{r['solve']:8.2f} {r['verify']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
-                  f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''})", flush=True)
+            new = _run(name, method, solver, args, None)
+            if args.old:
+                old = _run(name, method, solver, args, args.old)
+                if new and old:
+                    print(f"{'ratio':7s} {method:9s} {solver:8s} old / new: total {old[0] / new[0]:.2f}x, "
+                          f"user CPU {old[1] / new[1]:.2f}x ({old[1]:.1f} s against {new[1]:.1f} s)",
+                          flush=True)
+
+
+def _run(name: str, method: str, solver: str, args, tree: str | None) -> tuple[float, float] | None:
+    """One solve in a subprocess, its table row printed; (total wall s, user CPU s), or None if it failed.
+
+    ``tree``: the root of another checkout to run instead of this one (``--old``).
+    """
+    script, env, label = __file__, dict(os.environ), solver
+    if tree:
+        script = os.path.join(tree, "benchmarks", "bench_iqc.py")
+        env["PYTHONPATH"] = os.pathsep.join([tree, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        label = "old " + solver
+    cmd = [sys.executable, script, "--one", name, solver, method]
+    t0, cpu0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env,
+                             preexec_fn=lambda: _limit_memory(args.max_memory_gb))
+        r = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None
+        err = "" if r else (f"crashed: signal {-out.returncode} (memory limit "
+                            f"{args.max_memory_gb:g} GB?)" if out.returncode < 0 else
+                            (out.stderr.strip().splitlines() or ["?"])[-1][:70])
+    except subprocess.TimeoutExpired:
+        r, err = None, f"not finished within {args.timeout:.0f} s"
+    cpu = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime - cpu0
+    if r is None:
+        print(f"{name:7s} {method:9s} {label:8s} {'':>4s} {'':>6s} {'':>7s} {'':>8s} {'':>8s} "
+              f"{time.perf_counter() - t0:8.1f} {'-':>10s}  {err}", flush=True)
+        return None
+    gamma = f"{r['gamma']:.6f}" if r["gamma"] is not None else "None"
+    print(f"{name:7s} {method:9s} {label:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
+          f"{r['solve']:8.2f} {r['verify']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
+          f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''})", flush=True)
+    return r["total"], cpu
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ def test_structured_schur_complement_equals_the_dense_formula():
     lft, unc, signals = _problem()
     aug, mults, terms, cons = assemble(lft, unc, signals=signals)
     phis = fd.responses(aug, np.array([0.0, 0.7, 2.1]))
-    P = ipm.GridProblem(aug, terms, cons, phis, 1e-6)
+    P = ipm.GridTemplate(aug, terms, cons, 1e-6).problem(phis)
     block = P.blocks[0]
     rng = np.random.default_rng(1)
     n, K = block.base.shape[1], block.base.shape[0]
@@ -74,7 +74,8 @@ def test_dg_classes_split_the_schur_complement_exactly():
     # a rate-bounded block of 12 channels: the D-G term is 48 x 48 and splits into a D and a G class
     lft = random_lft(3, {"a": 12}, 2, 2, seed=1)
     aug, mults, terms, cons = assemble(lft, {"a": SLTV((-0.2, 0.3), rate=0.1)})
-    P = ipm.GridProblem(aug, terms, cons, fd.responses(aug, np.array([0.0, 0.4, 3.0])), 1e-6)
+    phis = fd.responses(aug, np.array([0.0, 0.4, 3.0]))
+    P = ipm.GridTemplate(aug, terms, cons, 1e-6).problem(phis)
     block = P.blocks[0]
     dg = block.terms[0]
     assert dg.nz == 48 and [(c.size, len(c.placements), len(c.cols)) for c in dg.classes] == [(24, 2, 300), (24, 2, 276)]
@@ -134,8 +135,8 @@ def test_unknown_constraint_kind_is_refused():
     aug, _, terms, _ = assemble(lft, {})
     x = cp.Variable()
     with pytest.raises(TypeError, match="does not handle"):
-        ipm.GridProblem(aug, terms, [x == 1], fd.responses(aug, np.array([0.0])), 1e-6)
-    plain = ipm.GridProblem(aug, terms, [], fd.responses(aug, np.array([0.0, 1.0])), 1e-6)
+        ipm.GridTemplate(aug, terms, [x == 1], 1e-6).problem(fd.responses(aug, np.array([0.0])))
+    plain = ipm.GridTemplate(aug, terms, [], 1e-6).problem(fd.responses(aug, np.array([0.0, 1.0])))
     assert math.isfinite(ipm.solve_grid(plain).gamma2)
 
 
@@ -146,3 +147,61 @@ def test_slow_pole_gain_is_not_inflated_by_the_margin():
     for eps in (1e-6, 1e-4):
         res = analyze(lft, {}, solver="IPM", method="frequency", eps=eps)
         assert res.verified and res.gamma == pytest.approx(1000.0, rel=1e-4)
+
+
+def test_warm_start_on_a_refined_grid_reaches_the_cold_optimum_in_fewer_iterations():
+    lft = random_lft(6, {"a": 3, "b": 2, "E": 3}, 3, 2, seed=7)
+    unc = {"a": SLTV((-1, 1), rate=0.2), "b": SLTV((-0.5, 1.0)), "E": NormBounded(0.2, shape=(2, 2))}
+    aug, _, terms, cons = assemble(lft, unc, signals=[BandedWhite(channels=[2])])
+    template = ipm.GridTemplate(aug, terms, cons, 1e-6)
+    coarse, added = np.linspace(0.0, np.pi, 6), np.array([0.3, 1.1, 2.4, 2.9])
+    first = ipm.solve_grid(template.problem(fd.responses(aug, coarse)))
+    fine = template.problem(fd.responses(aug, np.concatenate([coarse, added])))
+    start = first.restart.extended(fine)
+    assert start.S[0].shape[0] == 10 and np.linalg.eigvalsh(start.S[0]).min() > 0
+    warm = ipm.solve_grid(fine, start=start)
+    cold = ipm.solve_grid(fine)
+    assert warm.status == cold.status == "optimal"
+    assert warm.gamma2 == pytest.approx(cold.gamma2, rel=1e-5)
+    assert first.gamma2 < cold.gamma2 * (1 + 1e-6)          # more frequencies: more constraints
+    assert warm.iterations < cold.iterations
+
+
+def test_back_off_bisection_finds_the_smallest_back_off_that_holds():
+    # no uncertainty: the FDI holds iff gamma2 >= ||G||^2 (normalised), so which back-offs hold is
+    # known; the bisection must pick the same one as checking them all in order
+    from pipeline.iqc.analysis import _BACKOFF, _backed_off, _numeric
+
+    lft = random_lft(4, {}, 2, 2, seed=0)
+    aug, mults, _, _ = assemble(lft, {})
+    num_terms, problems = _numeric(mults, aug)
+    assert not problems
+    p = lft.partition()
+    g2 = hinf_norm(StateSpace(p["xx"], p["xu"], p["yx"], p["yu"], 1.0))[0] ** 2
+    for below in (0.0, 1e-6, 1e-4, 5e-4):
+        gamma2 = g2 * (1 - below)
+        in_order = next(gamma2 * (1 + t) + t for t in _BACKOFF
+                        if fd.fdi_holds(aug, fd.numeric_Q(aug, num_terms, gamma2 * (1 + t) + t, 0.0))[0])
+        found, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2)
+        assert found == in_order and found >= g2 * (1 - 1e-9) and lam0 < 0
+    none, (Q, failing, _) = _backed_off(aug, num_terms, 0.5 * g2)
+    assert none is None and failing.size and not fd.fdi_holds(aug, Q)[0]
+
+
+def test_screened_round_is_refined_early_or_finished_to_the_cold_optimum():
+    from pipeline.iqc.analysis import _screened
+
+    lft = random_lft(6, {"a": 3, "b": 2, "E": 3}, 3, 2, seed=7)
+    unc = {"a": SLTV((-1, 1), rate=0.2), "b": SLTV((-0.5, 1.0)), "E": NormBounded(0.2, shape=(2, 2))}
+    aug, mults, terms, cons = assemble(lft, unc, signals=[BandedWhite(channels=[2])])
+    template = ipm.GridTemplate(aug, terms, cons, 1e-6)
+    for omegas, holds in ((np.array([0.0, 1.5]), False), (fd.initial_grid(aug, 24), True)):
+        problem = template.problem(fd.responses(aug, omegas))
+        cold = ipm.solve_grid(problem)
+        out, screen = _screened(aug, mults, problem, None, None, False)
+        assert out.status == cold.status == "optimal"
+        if holds:                    # went on to the IPM's own gap: the cold optimum
+            assert screen is None and out.gamma2 == pytest.approx(cold.gamma2, rel=1e-6)
+        else:                        # stopped at the screen's gap and refined from there
+            assert not screen[0] and screen[1][1].size
+            assert out.gamma2 == pytest.approx(cold.gamma2, rel=2e-3)

@@ -469,22 +469,119 @@ def _new_frequencies(candidates: np.ndarray, grid: np.ndarray, tol: float = 1e-6
     return np.asarray(out)
 
 
+def _backed_off(aug: Augmented, num_terms, gamma2: float, largest: tuple | None = None
+                ) -> tuple[float | None, tuple]:
+    """The smallest ``gamma2 (1 + t) + t``, t in :data:`_BACKOFF`, whose FDI holds on the whole circle.
+
+    ``Lambda`` contains ``-gamma2 Phi^* Fd' Fd Phi``, so it only decreases as gamma2 grows: where
+    the largest back-off fails, every smaller one does. No back-off is checked first (it is
+    enough most often), then the largest (a round that needs refining costs two checks instead
+    of eight), then the smallest that holds is found by bisection (three checks more). Returns
+    the verified gamma2 or None, and ``(Q, failing, lam0)`` of
+    :func:`~pipeline.iqc.frequency.fdi_holds` for it (for the largest back-off when none holds).
+    Every gamma2 returned passed the check itself. ``largest``: the outcome ``(ok, (Q, failing,
+    lam0))`` of the largest back-off's check when already known (a failed one is all it takes).
+    """
+    if largest is not None and not largest[0]:
+        return None, largest[1]
+    ok, best = _check_backoff(aug, num_terms, gamma2, _BACKOFF[0])
+    if ok:
+        return gamma2 * (1 + _BACKOFF[0]) + _BACKOFF[0], best
+    ok, best = largest or _check_backoff(aug, num_terms, gamma2, _BACKOFF[-1])
+    if not ok:
+        return None, best
+    lo, hi = 0, len(_BACKOFF) - 1               # _BACKOFF[hi] holds, _BACKOFF[lo] fails
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        ok, out = _check_backoff(aug, num_terms, gamma2, _BACKOFF[mid])
+        if ok:
+            hi, best = mid, out
+        else:
+            lo = mid
+    return gamma2 * (1 + _BACKOFF[hi]) + _BACKOFF[hi], best
+
+
+def _check_backoff(aug: Augmented, num_terms, gamma2: float, t: float) -> tuple[bool, tuple]:
+    """The whole-circle check at ``gamma2 (1 + t) + t``: ``(holds, (Q, failing, lam0))``."""
+    Q = fd.numeric_Q(aug, num_terms, gamma2 * (1 + t) + t, 0.0)
+    ok, failing, lam0 = fd.fdi_holds(aug, Q)
+    return ok, (Q, failing, lam0)
+
+
+_SCREEN_GAP = 1e-3
+"""Relative gap of the IPM's first stop in a round (:func:`_screened`)."""
+
+
+def _screened(aug: Augmented, mults, problem: ipm.GridProblem, restart: ipm.Iterate | None,
+              options: dict | None, verbose: bool) -> tuple[ipm.IPMResult, tuple | None]:
+    """Solve a round's grid problem to the gap :data:`_SCREEN_GAP`, screen it, then finish it.
+
+    A round whose multipliers fail between the grid points is refined whatever the precision of
+    gamma, so the IPM stops first at a relative gap of :data:`_SCREEN_GAP` and the whole-circle
+    check runs at the largest back-off. If it fails there, the round is refined at once (the
+    last iterations of the IPM are spared); otherwise the IPM goes on from where it stopped to
+    its own gap. Nothing is verified here: the point returned is checked by :func:`_backed_off`.
+    Returns the IPM's outcome and the screen's check (None where it has to be redone: a
+    different point, or the multipliers' own checks fail).
+    """
+    out = _solve_ipm(problem, restart, options, verbose, gap_tol=_SCREEN_GAP)
+    if out.status != "optimal":
+        return out, None
+    num_terms, problems = _numeric(mults, aug)
+    if problems:
+        return out, None
+    screen = _check_backoff(aug, num_terms, out.gamma2, _BACKOFF[-1])
+    if not screen[0]:
+        return out, screen
+    tight = ipm.solve_grid(problem, verbose=verbose, start=out.last, **(options or {}))
+    if tight.status != "optimal":
+        problem.par.assign(out.x)              # the screened point stands (its variables back)
+        return replace(out, seconds=out.seconds + tight.seconds,
+                       iterations=out.iterations + tight.iterations), screen
+    return replace(tight, seconds=out.seconds + tight.seconds, iterations=out.iterations + tight.iterations,
+                   restart=out.restart), None
+
+
+def _solve_ipm(problem: ipm.GridProblem, restart: ipm.Iterate | None, options: dict | None,
+               verbose: bool, gap_tol: float | None = None) -> ipm.IPMResult:
+    """Solve a grid problem from the last round's restart point; from the cold start if that fails.
+
+    A warm start that ends other than "optimal" is not trusted to mean infeasible: the problem is
+    solved again from the cold start (the seconds of both count). ``gap_tol``: the relative gap
+    to stop at (None: :func:`~pipeline.iqc.ipm.solve_grid`'s own, or that of ``options``).
+    """
+    opts = {**(options or {}), **({} if gap_tol is None else {"gap_tol": gap_tol})}
+    out = None
+    if restart is not None:
+        out = ipm.solve_grid(problem, verbose=verbose, start=restart.extended(problem), **opts)
+        if out.status == "optimal":
+            return out
+    cold = ipm.solve_grid(problem, verbose=verbose, **opts)
+    return replace(cold, seconds=cold.seconds + (out.seconds if out else 0.0))
+
+
 def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_rounds, verbose, t0,
                    base) -> IQCResult:
     omegas = fd.initial_grid(aug, grid)
     t_build, t_solve, t_verify = time.perf_counter() - t0, 0.0, 0.0
     failing = np.zeros(0)
+    if solver == IPM:
+        t1 = time.perf_counter()
+        template, restart = ipm.GridTemplate(aug, terms, cons, eps), None
+        phis = np.zeros((0, aug.nX + aug.sig.nU, aug.sig.nU), dtype=complex)
+        t_build += time.perf_counter() - t1
     for _ in range(max_rounds):
         if solver == IPM:
             t1 = time.perf_counter()
-            grid_problem = ipm.GridProblem(aug, terms, cons, fd.responses(aug, omegas), eps)
+            phis = np.concatenate([phis, fd.responses(aug, omegas[len(phis):])])
+            grid_problem = template.problem(phis)
             t_build += time.perf_counter() - t1
-            out = ipm.solve_grid(grid_problem, verbose=verbose, **(options or {}))
+            out, largest = _screened(aug, mults, grid_problem, restart, options, verbose)
             t_solve += out.seconds
-            status, gamma2, msg = out.status, out.gamma2, out.message
+            status, gamma2, msg, restart = out.status, out.gamma2, out.message, out.restart
             n_var = grid_problem.n_var
         else:
-            t1 = time.perf_counter()
+            t1, largest = time.perf_counter(), None
             g, grid_cons = fd.grid_problem(aug, terms, omegas, eps)
             problem = cp.Problem(cp.Minimize(g), [*grid_cons, *cons])
             t_build += time.perf_counter() - t1
@@ -499,13 +596,8 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         t1 = time.perf_counter()
         num_terms, problems = _numeric(mults, aug)
         verified_g, lam0 = None, None
-        for t in _BACKOFF if not problems else ():
-            g_try = gamma2 * (1 + t) + t
-            Q = fd.numeric_Q(aug, num_terms, g_try, 0.0)
-            ok, failing, lam0 = fd.fdi_holds(aug, Q)
-            if ok:
-                verified_g = g_try
-                break
+        if not problems:
+            verified_g, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2, largest)
         if verified_g is not None or problems:
             t_verify += time.perf_counter() - t1
             break
@@ -519,7 +611,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
                   f"{np.round(failing, 4).tolist()}; adding {np.round(new, 4).tolist()}")
         if new.size == 0:
             break
-        omegas = np.unique(np.concatenate([omegas, new]))
+        omegas = np.concatenate([omegas, new])       # appended: the IPM's restart point keeps its order
     res = _finish(n_var, aug, "verified" if verified_g is not None else "unverified", "",
                   t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam0,
                   multipliers={m.name: m.found() for m in mults}, n_frequencies=len(omegas))

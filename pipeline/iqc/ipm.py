@@ -21,13 +21,15 @@ with their placements stacked along the frequency axis, which shrinks ``K`` four
 scaling (:func:`_classes`, :func:`_stacked`). A Newton step costs a few products per pair of
 classes, linear in the number of frequencies and independent of the plant's state dimension.
 Infeasible start and Mehrotra's predictor-corrector (as in SDPT3, Toh, Todd and Tutuncu 1999); a
-grid problem whose primal residual does not vanish is reported as infeasible.
+grid problem whose primal residual does not vanish is reported as infeasible. Across the rounds of
+a grid refinement the frequency-free part of the problem is built once (:class:`GridTemplate`)
+and each round starts from a well-centred iterate of the last (:meth:`Iterate.extended`).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cvxpy as cp
 import numpy as np
@@ -323,7 +325,7 @@ def _ratio(v: np.ndarray, dv: np.ndarray) -> float:
 
 @dataclass
 class IPMResult:
-    """Outcome of :func:`solve_grid`: ``status`` is "optimal", "infeasible" or "stalled"."""
+    """Outcome of :func:`solve_grid`: ``status`` is "optimal", "infeasible" or "stalled"; points to restart from."""
 
     status: str
     x: np.ndarray | None
@@ -331,38 +333,70 @@ class IPMResult:
     iterations: int
     seconds: float
     message: str = ""
+    restart: Iterate | None = None
+    last: Iterate | None = None
 
 
-class GridProblem:
-    """The gridded IQC SDP of one frequency grid, ``min gamma2`` over blocks ``S_j = B_j + A_j(x) >= 0``.
+@dataclass
+class Iterate:
+    """A primal-dual point of a grid problem: ``x``, the slacks ``S``, ``s`` and duals ``Z``, ``z``."""
 
+    x: np.ndarray
+    S: list[np.ndarray]
+    Z: list[np.ndarray]
+    s: np.ndarray
+    z: np.ndarray
+
+    def extended(self, problem: GridProblem) -> Iterate:
+        """This point (of a grid whose frequencies lead ``problem``'s) with the new frequencies added.
+
+        The new blocks of ``-Lambda`` get the slack ``S_k = B_k + A_k(x) + t_k I``, shifted to have
+        smallest eigenvalue ``sqrt(mu)`` (``mu`` the point's complementarity), and the centred dual
+        ``Z_k = mu S_k^-1``: the primal residual sits on the new frequencies only.
+        """
+        b = problem.blocks[0]
+        k_old = self.S[0].shape[0]
+        mu = (sum(np.einsum("kij,kji->", S, Z).real for S, Z in zip(self.S, self.Z)) + self.s @ self.z) \
+            / (sum(S.shape[0] * S.shape[1] for S in self.S) + len(self.s))
+        M = _herm((b.base + b.apply(self.x))[k_old:])
+        shift = np.sqrt(mu) - np.minimum(np.linalg.eigvalsh(M).min(axis=1), 0.0)
+        S_new = M + shift[:, None, None] * np.eye(M.shape[1])
+        Z_new = mu * np.linalg.inv(S_new)
+        return Iterate(self.x, [np.concatenate([self.S[0], S_new]), *self.S[1:]],
+                       [np.concatenate([self.Z[0], _herm(Z_new)]), *self.Z[1:]], self.s, self.z)
+
+
+class GridTemplate:
+    """The frequency-free part of the gridded IQC SDP, built once for every grid of a refinement.
+
+    The affine maps of the multipliers (from cvxpy, the slow part of assembling), their split into
+    classes (:func:`_classes`), the multipliers' own LMIs and inequalities and the objective do
+    not depend on the frequencies; :meth:`problem` adds the responses of one grid.
     Decision vector: the multipliers' reduced coordinates (:class:`Parametrisation`), then gamma2.
     """
 
-    def __init__(self, aug: Augmented, terms, constraints, phis: np.ndarray, eps: float) -> None:
+    def __init__(self, aug: Augmented, terms, constraints, eps: float) -> None:
         self.par = par = Parametrisation(_variables(terms, constraints))
         self.n_var = n = par.size + 1
-        Fy, Fd = aug.perf()
-        # Lambda_k + eps I <= 0 (the margin on the free inputs, as the cvxpy grid problem)
-        base = -(np.conj(np.swapaxes(phis, 1, 2)) @ (Fy.T @ Fy) @ phis) - eps * np.eye(aug.sig.nU)
-        fterms = []
+        self.eps, self.nU = eps, aug.sig.nU
+        self.Fy, Fd = aug.perf()
+        self.terms = []                                     # (F, offset of M, the term without Y)
         for F, M in terms:
-            J, off = _symmetrised(*par.affine(M, n), F.shape[0])
-            Y = F @ phis
-            base -= _sandwich(Y, off.reshape(F.shape[0], F.shape[0]))
-            fterms.append(_term(Y, J))
+            nz = F.shape[0]
+            J, off = _symmetrised(*par.affine(M, n), nz)
+            self.terms.append((F, off.reshape(nz, nz), _term(np.zeros((0, nz, 0)), J)))
         nd = Fd.shape[0]
         Jg = sp.csr_matrix((-np.eye(nd).reshape(-1), (np.arange(nd * nd), np.full(nd * nd, par.size))),
                            shape=(nd * nd, n))
-        fterms.append(_term(Fd @ phis, Jg.tocsr()))
-        self.blocks = [_Block(base, -1.0, fterms)]            # -Lambda_k >= 0
+        self.terms.append((Fd, None, _term(np.zeros((0, nd, 0)), Jg.tocsr())))
+        self.fixed: list[_Block] = []                        # the multipliers' LMIs
         a0, G = [], []
         for con in constraints:
             if isinstance(con, cp.constraints.PSD):
                 m = con.args[0].shape[0]
                 J, off = _symmetrised(*par.affine(con.args[0], n), m)
-                self.blocks.append(_Block(off.reshape(1, m, m).astype(complex), 1.0,
-                                          [_term(np.eye(m, dtype=complex)[None], J)]))
+                self.fixed.append(_Block(off.reshape(1, m, m).astype(complex), 1.0,
+                                         [_term(np.eye(m, dtype=complex)[None], J)]))
             elif isinstance(con, cp.constraints.Inequality):
                 J, off = par.affine(con.expr, n)               # expr <= 0
                 a0.append(-off)
@@ -373,6 +407,31 @@ class GridProblem:
         self.G = sp.vstack(G, format="csr") if G else sp.csr_matrix((0, n))
         self.c = np.zeros(n)
         self.c[par.size] = 1.0
+
+    def problem(self, phis: np.ndarray) -> GridProblem:
+        """The grid problem at the responses ``phis`` (of :func:`~pipeline.iqc.frequency.responses`)."""
+        return GridProblem(self, phis)
+
+
+class GridProblem:
+    """The gridded IQC SDP of one frequency grid, ``min gamma2`` over blocks ``S_j = B_j + A_j(x) >= 0``.
+
+    ``blocks[0]`` holds ``-Lambda_k >= 0`` for every grid frequency, the others the multipliers'
+    LMIs of the :class:`GridTemplate`.
+    """
+
+    def __init__(self, template: GridTemplate, phis: np.ndarray) -> None:
+        T = template
+        self.par, self.n_var, self.a0, self.G, self.c = T.par, T.n_var, T.a0, T.G, T.c
+        # Lambda_k + eps I <= 0 (the margin on the free inputs, as the cvxpy grid problem)
+        base = -(np.conj(np.swapaxes(phis, 1, 2)) @ (T.Fy.T @ T.Fy) @ phis) - T.eps * np.eye(T.nU)
+        fterms = []
+        for F, off, t in T.terms:
+            Y = F @ phis
+            if off is not None:
+                base -= _sandwich(Y, off)
+            fterms.append(replace(t, Y=Y))
+        self.blocks = [_Block(base, -1.0, fterms), *T.fixed]            # -Lambda_k >= 0
         self.nu = sum(b.nu for b in self.blocks) + len(self.a0)
 
 
@@ -402,8 +461,17 @@ def _solve_spd(H: np.ndarray):
     return lambda rhs: (V @ ((V.T @ (rhs / scale)) / lam)) / scale
 
 
+def _cold_start(P: GridProblem) -> Iterate:
+    """``x = 0``, ``S = s_0 I`` (``s_0`` at least the data's largest entry) and ``Z = 10 I``."""
+    scale_p = max(10.0, max(np.abs(b.base).max() for b in P.blocks), np.abs(P.a0).max(initial=0.0))
+    eye = [np.broadcast_to(np.eye(b.base.shape[1]), b.base.shape).astype(complex) for b in P.blocks]
+    return Iterate(np.zeros(P.n_var), [scale_p * e for e in eye], [10.0 * e for e in eye],
+                   np.full(len(P.a0), scale_p), np.full(len(P.a0), 10.0))
+
+
 def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
-               max_iterations: int = 80, stall: int = 10, verbose: bool = False) -> IPMResult:
+               max_iterations: int = 80, stall: int = 10, verbose: bool = False,
+               start: Iterate | None = None, restart_gap: float = 1e-1) -> IPMResult:
     """Mehrotra predictor-corrector from an infeasible start; cvxpy variables are assigned.
 
     Stops when the primal residual is below ``tol`` and either the relative duality gap is below
@@ -411,15 +479,18 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
     reports "infeasible" when the primal residual has not shrunk by 10 % over ``stall``
     iterations. Only the primal point is used (and verified), so the dual residual, which floors
     near the optimum of the larger grids, is reported but not required to vanish.
+
+    ``start``: a point to start from (a refinement round starts from :attr:`IPMResult.restart`
+    of the last, :meth:`Iterate.extended` to the new grid), else the cold start ``S = s_0 I``,
+    ``Z = 10 I``. The result's ``restart`` is the first iterate whose relative gap fell below
+    ``restart_gap`` (an optimum itself lies on the boundary, a poor start for a larger grid);
+    ``last`` is the final one (``start=last`` with a smaller ``gap_tol`` goes on from it).
     """
-    start = time.perf_counter()
+    t_start = time.perf_counter()
     P, n = problem, problem.n_var
-    x = np.zeros(n)
-    scale_p = max(10.0, max(np.abs(b.base).max() for b in P.blocks), np.abs(P.a0).max(initial=0.0))
-    S = [scale_p * np.broadcast_to(np.eye(b.base.shape[1]), b.base.shape).astype(complex) for b in P.blocks]
-    Z = [np.broadcast_to(np.eye(b.base.shape[1]), b.base.shape).astype(complex) * 10.0 for b in P.blocks]
-    s = np.full(len(P.a0), scale_p)
-    z = np.full(len(P.a0), 10.0)
+    start = start or _cold_start(P)
+    x, S, Z, s, z = start.x, start.S, start.Z, start.s, start.z
+    restart, ap, ad = None, 0.0, 0.0
     norm_b = 1.0 + max(np.linalg.norm(b.base) for b in P.blocks)
     gaps, history = [], []
     for it in range(1, max_iterations + 1):
@@ -433,18 +504,22 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
         res_p = max([np.linalg.norm(r) for r in rp] + [np.abs(rp_s).max(initial=0.0)]) / norm_b
         res_d = np.linalg.norm(rd) / (1.0 + np.linalg.norm(P.c))
         if verbose:
-            print(f"ipm {it:3d} gamma2 {obj:.10g} gap {gap:.2e} res_p {res_p:.2e} res_d {res_d:.2e}")
+            print(f"ipm {it:3d} gamma2 {obj:.10g} gap {gap:.2e} res_p {res_p:.2e} res_d {res_d:.2e} "
+                  f"steps {ap:.2f} {ad:.2f}")
         history.append(res_p)
         if it > stall and res_p > 1e-6 and res_p > 0.9 * history[-1 - stall]:
-            return _done(P, "infeasible", None, it, start,
+            return _done(P, "infeasible", None, it, t_start,
                          f"the primal residual stopped decreasing at {res_p:.2e} (from "
                          f"{history[0]:.2e}): the grid LMIs appear infeasible")
         gaps.append(gap)
+        if restart is None and gap < restart_gap and res_p < tol:
+            restart = Iterate(x, S, Z, s, z)
         # near the optimum the Schur complement is ill-conditioned and the gap and the dual
         # residual floor; the primal point, which is all that is verified, no longer moves then
         stagnant = len(gaps) > 3 and gap > 0.5 * gaps[-4] and gap < 1e2 * gap_tol
         if res_p < tol and (gap < gap_tol or stagnant):
-            return _done(P, "optimal", x, it, start, f"relative gap {gap:.1e}, dual residual {res_d:.1e}")
+            return _done(P, "optimal", x, it, t_start, f"relative gap {gap:.1e}, dual residual {res_d:.1e}",
+                         restart, Iterate(x, S, Z, s, z))
         LiS = [_inverse_factor(Si) for Si in S]
         LiZ = [_inverse_factor(Zi) for Zi in Z]
         Sinv = [_herm(np.conj(np.swapaxes(Li, 1, 2)) @ Li) for Li in LiS]
@@ -491,11 +566,12 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
     msg = (f"the primal residual {res_p:.2e} did not vanish in {max_iterations} iterations: the grid "
            f"LMIs appear infeasible" if status == "infeasible" else
            f"relative gap {gap:.2e}, dual residual {res_d:.2e} after {max_iterations} iterations")
-    return _done(P, status, x if status == "stalled" else None, max_iterations, start, msg)
+    return _done(P, status, x if status == "stalled" else None, max_iterations, t_start, msg)
 
 
-def _done(P: GridProblem, status: str, x, iterations: int, start: float, message: str = "") -> IPMResult:
+def _done(P: GridProblem, status: str, x, iterations: int, start: float, message: str = "",
+          restart: Iterate | None = None, last: Iterate | None = None) -> IPMResult:
     if x is not None:
         P.par.assign(x[:-1])
     return IPMResult(status, None if x is None else x[:-1].copy(), None if x is None else float(x[-1]),
-                     iterations, time.perf_counter() - start, message)
+                     iterations, time.perf_counter() - start, message, restart, last)
