@@ -350,6 +350,7 @@ def _markdown(res: dict, found: dict, plots: list[str], run: dict, config: Study
           f"Coverage data: {cov['method']}, {cov['n_runs']} runs in the database, {cov['rejected']} rejected "
           f"(V_i < L_v), {len(cov['selected'])} selected with {cov['n_samples']} samples "
           f"(MD discrepancy {_g(disc)} over {', '.join(cov.get('selection_variables', []))}).", ""]
+    L += _coverage_lines(cov, res.get("models", {}))
     L += ["## Table I: CFNN reduction (losses: the data term of eq. (13))", ""]
     if res["cfnn"]:
         L += ["| m | T_L | V_L | PCA T_L | PCA V_L | Delta size | PCA Delta size | epochs (best; ended by) | time s |",
@@ -471,6 +472,27 @@ def _disturbance(res: dict) -> list[str]:
               "| group | H-inf norm (normalised d) | before (physical units) |", "|---|---|---|"]
         L += [f"| {g} | {_g(v)} | {_g(before[g]) if g in before else '-'} |" for g, v in dist["hinf_by_group"].items()]
     return L + [""]
+
+
+def _coverage_lines(cov: dict, models: dict) -> list[str]:
+    """How much of H the selected data span, the rate check, and the SLTV bounds given to the IQC."""
+    L = []
+    if cov.get("range_fraction"):
+        L += ["Share of each selection variable's envelope range spanned by the selected samples: "
+              + ", ".join(f"{v} {_g(f)}" for v, f in cov["range_fraction"].items()) + ".", ""]
+    for v, check in (cov.get("rate_check") or {}).items():
+        L += [f"Largest increment of {v} per sample over consecutive samples of the selected runs: "
+              f"{_g(check['rate'])}, beside the kinematics: max |p| dt = {_g(check['p_max_dt'])}, "
+              f"max |{v}'| dt = {_g(check['phi_dot_max_dt'])}.", ""]
+    rows = [(m, name, b) for m, entry in sorted(models.items(), key=lambda kv: int(kv[0]))
+            for name, b in entry.get("bounds", {}).items()]
+    if rows:
+        L += ["SLTV descriptions given to the IQC (range and largest increment per sample, from "
+              "consecutive samples of the selected runs):", "",
+              "| m | parameter | lower | upper | rate |", "|---|---|---|---|---|"]
+        L += [f"| {m} | {name} | {_g(b['range'][0])} | {_g(b['range'][1])} | {_g(b['rate'])} |" for m, name, b in rows]
+        L += [""]
+    return L
 
 
 # ---------------------------------------------------------------------------------------- plots
