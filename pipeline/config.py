@@ -219,15 +219,14 @@ class IQCConfig:
     """Rate-bounded SLTV multipliers (increment bounds from the data); False: D-G scalings."""
     basis_length: int = 2
     pole: float = -0.5
-    banded_white: bool = False
-    """Banded white noise IQC on the sensor-noise channels (UAS), as the paper. Off by default for
-    time: with the IPM of 14c1547 it lowered gamma from 89.41 to 36.91 for m = 0 (17.9 s against
-    0.8 s), to 37.05 with Delta_E (156 s against 1.4 s) and from 128.8 to 68.73 for m = 1 (438 s
-    against 90 s). The warm-started, screened refinement rounds of issue 16 made the banded-white
-    analyses of the quick study's models 1.3x (m = 0), 2.9x (m = 0 with Delta_E), 8.8x (m = 1)
-    and 5.7x (m = 1 with Delta_E) faster (user CPU, old and new in one sitting); the full
-    study's models, m = 6 with Delta_E the longest, have not been measured with it, so it stays
-    off until they are."""
+    banded_white: bool = True
+    """Banded white noise IQC on the sensor-noise channels (UAS), over ``[-omega, omega]`` with
+    basis poles ``poles``: the paper's setting (Section VI-4). On the full default study's models
+    (normalised d, issue 13) the IQC stage took 61 s of wall time with it, two analyses at a time
+    (stage times; m = 0: gamma 3.233 against 3.240 without, 6.4 s; with Delta_E 4.075 against
+    4.085, 8.6 s; m = 1, 2, 6 infeasible in 16, 51 and 29 s). In the physical units of 14c1547 it
+    mattered far more (m = 0: 89.41 -> 36.91), since the worst case then was slow pitch-attitude
+    noise."""
     omega: float = 2.0 * math.pi / 3.0
     poles: list[float] = field(default_factory=lambda: [-0.9, 0.9])
     nonlinear_error: bool = True
