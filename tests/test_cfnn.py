@@ -289,3 +289,17 @@ def test_training_records_what_ended_it(lpv3):
     assert early.stopped_ == "early" and len(early.history_) == 4 and early.best_epoch_ == 0
     timed = CFNN(m=1, max_epochs=50, patience=50, max_seconds=0.0, seed=0).fit(lpv3, W1, z)
     assert timed.stopped_ == "time" and len(timed.history_) == 2 and timed.split_ == "samples"
+
+
+def test_encoder_is_complex_step_safe():
+    """The adjoints of the UAS envs differentiate the scheduling mu(z_bar) by complex step: the
+    encoder must carry the imaginary part through (a cast to float drops it silently)."""
+    from pipeline.cfnn.reduced import Encoder
+    rng = np.random.default_rng(0)
+    layers = [(rng.normal(size=(4, 3)), rng.normal(size=4)), (rng.normal(size=(2, 4)), rng.normal(size=2))]
+    enc = Encoder(rng.normal(size=(3, 5)), layers, shift=np.zeros(3), scale=np.ones(3), trim_exact=True)
+    z, v = rng.normal(size=5), rng.normal(size=5)
+    complex_step = enc(z + 1e-30j * v).imag / 1e-30
+    central = (enc(z + 1e-6 * v) - enc(z - 1e-6 * v)) / 2e-6
+    np.testing.assert_allclose(complex_step, central, rtol=1e-7)
+    assert np.all(np.abs(complex_step) > 1e-4)

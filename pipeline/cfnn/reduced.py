@@ -62,7 +62,7 @@ class Encoder:
 
     def rho(self, z_bar) -> np.ndarray:
         """Scheduling parameters ``rho = W1 z_bar``, eq. (10)."""
-        z_bar = np.asarray(z_bar, dtype=float)
+        z_bar = _numeric(z_bar)
         if z_bar.shape[-1:] != (self.n_inputs,):
             raise ShapeError(f"z_bar must have last dimension {self.n_inputs} (states then inputs), "
                              f"got shape {z_bar.shape}")
@@ -70,7 +70,7 @@ class Encoder:
 
     def from_rho(self, rho) -> np.ndarray:
         """``mu = eta(rho)``, eq. (11) (``eta(rho) - eta(0)`` with ``trim_exact``)."""
-        rho = np.asarray(rho, dtype=float)
+        rho = _numeric(rho)
         c = (rho.reshape(-1, rho.shape[-1]) - self.shift) / self.scale
         if self.trim_exact:                  # the value at trim, in the same products as the samples
             c = np.concatenate([c, (np.zeros((1, rho.shape[-1])) - self.shift) / self.scale])
@@ -91,10 +91,17 @@ class Encoder:
         if self.nx is None or np.any(self.W1[:, self.nx:] != 0):
             raise ConfigError("mu depends on the inputs (W1 has non-zero input columns) or nx is "
                               "unknown; call the encoder on z_bar = [x_bar; u_bar] instead")
-        x_bar = np.asarray(x_bar, dtype=float)
+        x_bar = _numeric(x_bar)
         if x_bar.shape[-1:] != (self.nx,):
             raise ShapeError(f"x_bar must have last dimension {self.nx}, got shape {x_bar.shape}")
         return self.from_rho(x_bar @ self.W1[:, :self.nx].T)
+
+
+def _numeric(values) -> np.ndarray:
+    """``values`` as a float array, or complex where it is complex (the encoder is complex-step
+    safe: the adjoints of the falsification envs differentiate through it, :mod:`lftgym.envs.uas_gradients`)."""
+    values = np.asarray(values)
+    return values.astype(np.result_type(values.dtype, float), copy=False)
 
 
 def _poly_mul(a: Poly, b: Poly) -> Poly:
