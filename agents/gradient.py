@@ -55,9 +55,12 @@ class GradientOracle:
         start = time.perf_counter()
         traj = simulate(self.env, p)
         wall = (time.perf_counter() - start) / p.shape[0]
+        reason = traj.pair.reason
         for i in range(p.shape[0]):
+            why = (str(reason[i]) or None) if reason is not None else None
             self.evaluator.record(p[i], traj.objective[i], wall, {
                 "kind": "forward", "diverged": bool(traj.diverged[i]), "ended": bool(traj.ended[i]),
+                "invalid": "diverged" if traj.diverged[i] else why,
                 "left_envelope": bool(traj.pair.left_envelope[i]),
                 "error_norm": float(np.sqrt(traj.error_sq[i])),
                 "input_norm": float(np.sqrt(traj.input_sq[i]))})

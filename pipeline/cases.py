@@ -269,7 +269,7 @@ class UASCase(Case):
         """The env on ``pair`` searching ``cfg.signals`` (default: every channel of d) in the
         pair's default box (:meth:`lftgym.envs.uas_pair.UASPair.box`)."""
         names = list(pair.signal_names)
-        chosen = names if cfg.signals is None else list(cfg.signals)
+        chosen = list(pair.live_channels) if cfg.signals is None else list(cfg.signals)
         unknown = [n for n in chosen if n not in names]
         if unknown:
             raise ConfigError(f"error_gain.signals {unknown} are not channels of the UAS disturbance {names}")

@@ -161,7 +161,8 @@ class ErrorGainConfig:
     """Start the agent from the worst case of the linear loop at trim (the LFT's nominal part;
     :mod:`agents.seeding`), computed on that model and charged one simulation."""
     budget: int = 128
-    """Simulations per search (one adjoint of the UAS loops is charged 10), the same for Monte Carlo."""
+    """Simulations per search (a forward run of the UAS loops with its adjoint is charged 10), the
+    same for Monte Carlo."""
     monte_carlo: bool = True
     horizon_s: float | None = None
     """Horizon of one run (s); None: 60 s for the UAS (more than five times the linear loop's

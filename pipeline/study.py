@@ -365,7 +365,7 @@ class Study:
         start = time.perf_counter()
         agent = agents.make(name) if model is None else agents.make("seeded", agent=name, model=model)
         result = agent.run(env, budget, seed=seed)
-        reasons = [e.info.get("invalid") for e in result.evaluations]
+        reasons = [e.info.get("invalid") for e in result.evaluations if e.info.get("kind") != "adjoint"]
         invalid = {r: sum(x == r for x in reasons) for r in ("left_envelope", "scheduling", "diverged")}
         return {"best": result.best_objective, "curve": result.curve.tolist(), "n_simulations": result.n_simulations,
                 "seconds": time.perf_counter() - start, "best_params": result.best_params.tolist(),
@@ -383,7 +383,7 @@ class Study:
         limits = (np.array([b["range"][0] for b in bounds.values()]),
                   np.array([b["range"][1] for b in bounds.values()])) if bounds else None
         out: dict[str, dict] = {}
-        for kind in c.pairs:
+        for kind in [k for k in ("iqc", "eom") if k in c.pairs]:          # iqc first: eom may repeat it
             if kind not in case.pair_kinds:
                 out[kind] = {**out[case.pair_kinds[0]], "same_as": case.pair_kinds[0]}
                 continue
@@ -543,7 +543,7 @@ class Study:
         c = self.config.iqc
         if out is not None and out[0] == "error":
             message = f"stage {name} failed: the IQC analysis failed: {out[1]}"
-            log.error("%s", message)
+            log.error("stage %s: failed: the IQC analysis failed: %s", name, out[1])
             return {"gamma": None, "verified": False, "status": "failed", "lmi_dim": None, "seconds": None,
                     "message": message}
         if out is None:

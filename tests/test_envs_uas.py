@@ -258,3 +258,24 @@ def test_uas_rows_do_not_depend_on_the_rest_of_the_batch():
     _, infos = env.evaluate(p, return_info=True)
     assert infos[0]["invalid"] == "left_envelope" and infos[1]["invalid"] is None
     assert env.evaluate(p)[1] == pytest.approx(env.evaluate(p[1])[0], rel=1e-12)
+
+
+def test_uas_run_ends_where_a_loop_diverges_in_both_simulation_paths():
+    # an unstable model loop diverges (and is frozen) long before the reference leaves H: the run
+    # counts up to the divergence in evaluate and in the adjoint path's forward run alike
+    from lftgym.envs.gradients import simulate
+    M = np.zeros((12, 18))
+    M[:12, :12], M[:12, 12:] = 1.05 * np.eye(12), 1e-4
+    env = ErrorGain(kind="eom", model=PolyLPV((), {(): M}, 12, 6), signals={"wind_d": (-15.0, 15.0)},
+                    n_segments=1, segment_steps=500)
+    values, infos = env.evaluate(np.array([[1.0]]), return_info=True)
+    run = simulate(env, np.array([[1.0]]))
+    assert infos[0]["invalid"] == "diverged" and run.pair.reason[0] == "diverged"
+    assert run.objective[0] == pytest.approx(values[0], rel=1e-9) and values[0] > 0
+
+
+def test_uas_channels_without_effect_are_left_out():
+    env = ErrorGain(kind="gain", turbulence="none", n_segments=2, segment_steps=10)
+    assert env.signals.names == tuple(n for n in env.pair.signal_names if not n.startswith("turb_"))
+    with pytest.raises(ConfigError, match="no effect"):
+        env.pair.box(["turb_u"])

@@ -64,7 +64,8 @@ class PairTrajectory:
     ``d`` (batch, N, nd) the input, ``dy`` (batch, N, ny) the output error, ``states`` what the
     adjoint needs (e.g. the per-sample states, or None), ``diverged`` and ``left_envelope``
     (batch,) flags, ``noise`` the unsearched randomness used; ``valid`` (batch, N), where the
-    pair marks a valid prefix (then ``d`` and ``dy`` are zero after it), else None.
+    pair marks a valid prefix (then ``d`` and ``dy`` are zero after it), else None, and
+    ``reason`` (batch,) why a row's prefix ended ("" where it did not).
     """
 
     d: np.ndarray
@@ -74,6 +75,7 @@ class PairTrajectory:
     left_envelope: np.ndarray
     noise: Any = None
     valid: np.ndarray | None = None
+    reason: np.ndarray | None = None
 
 
 class ErrorPair(ABC):

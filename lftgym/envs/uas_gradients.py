@@ -114,21 +114,20 @@ class UASAdjoint:
                 states.append(hist)
                 xs.append(x_hist)
                 us.append(u_hist)
-        valid, diverged = self._validity(xs, us)
+        valid, diverged, reason = self._validity(xs, us)
         dy = xs[0] - xs[1] if len(xs) > 1 else xs[0]
         dy = np.where(valid[:, :, None], dy, 0.0)
         z = uas_absolute(pair.reference, xs[0], us[0], pair._cols)
         left = ~np.all((z >= pair.envelope.lower) & (z <= pair.envelope.upper), axis=(1, 2))
         return PairTrajectory(np.where(valid[:, :, None], d, 0.0), dy,
                               {"states": states, "reference": (ref_bar, cos_h, sin_h), "d": d},
-                              diverged, left, noise, valid)
+                              diverged, left, noise, valid, reason)
 
-    def _validity(self, xs, us) -> tuple[np.ndarray, np.ndarray]:
-        """The valid prefix (:meth:`UASPair.validity`) and the diverged flags."""
-        from lftgym.systems.uas.closed_loop import DIVERGENCE_LIMITS
-        valid, _ = self.pair.validity(xs, us)
-        beyond = np.logical_or.reduce([np.any(~(np.abs(x) < DIVERGENCE_LIMITS), axis=(1, 2)) for x in xs])
-        return valid, beyond & valid[:, -1]
+    def _validity(self, xs, us) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The valid prefix and its end's reason (:meth:`UASPair.validity`: it ends where a loop
+        leaves the divergence limits) and the diverged flags (none: such a row has ended)."""
+        valid, reason = self.pair.validity(xs, us)
+        return valid, np.zeros(valid.shape[0], dtype=bool), reason
 
     def adjoint(self, trajectory: PairTrajectory, cotangent: np.ndarray) -> np.ndarray:
         """Reverse recursion through the complex-step Jacobians of :func:`loop_step`, per loop:

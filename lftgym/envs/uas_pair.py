@@ -56,7 +56,8 @@ def edge_amplitudes(loop, envelope, *, n_freq: int = 400) -> np.ndarray:
     for w in np.concatenate([[0.0], np.logspace(-4.0, np.log10(np.pi), n_freq - 1)]):
         G = C[cols] @ np.linalg.solve(np.exp(1j * w) * np.eye(n) - cl.A, cl.B) + D[cols]
         peak = np.maximum(peak, np.abs(G))
-    return np.min(room[:, None] / np.maximum(peak, 1e-300), axis=0)
+    with np.errstate(divide="ignore"):
+        return np.min(room[:, None] / peak, axis=0)            # inf: the channel has no effect
 
 
 def uas_envelope_columns(envelope) -> np.ndarray:
@@ -203,14 +204,15 @@ class UASPair(ErrorPair):
             lo, hi = (np.asarray(b, dtype=float) for b in scheduling_bounds)
             if self._rho is None:
                 raise ConfigError("scheduling_bounds need a PolyLPV model (the linear model has no scheduling)")
-            if lo.shape != hi.shape or np.any(lo > hi):
-                raise ConfigError(f"scheduling_bounds must be (lower, upper) of equal shape with lower <= "
-                                  f"upper, got {lo} and {hi}")
+            n_rho = np.shape(self._rho(np.zeros((1, 12)), np.zeros((1, 6))))[-1]
+            if lo.shape != (n_rho,) or hi.shape != (n_rho,) or np.any(lo > hi):
+                raise ConfigError(f"scheduling_bounds must be (lower, upper) with {n_rho} entries each (the "
+                                  f"model's scheduling parameters) and lower <= upper, got {lo} and {hi}")
             self._bounds = (lo, hi)
         self.dt = self.reference.dt
         self.signal_names = self.reference.disturbance_names
         self.edge = edge_amplitudes(self.reference, self.envelope)
-        self.default_bounds = self.box(self.signal_names)
+        self.default_bounds = self.box(self.live_channels)
         self.initial_values = dict.fromkeys(self.signal_names, 0.0)     # d ramps up from 0 (trim)
         self.default_interpolation = "linear"
         #: 12 segments of 5 s: 60 s, more than five times the linear loop's slowest time constant
@@ -220,6 +222,11 @@ class UASPair(ErrorPair):
         self._half = np.maximum(0.5 * self.envelope.width, 1e-12)
         self.obs_dim = (1 if self.model is None else 2) * int(self._states.sum())
 
+    @property
+    def live_channels(self) -> tuple[str, ...]:
+        """The disturbance channels that act on the loop (all but, e.g., turbulence 'none')."""
+        return tuple(n for n, b in zip(self.signal_names, self.edge) if np.isfinite(b))
+
     def box(self, names) -> dict[str, tuple[float, float]]:
         """The default search box of the channels ``names``: ``|d_i| <= edge_i / sqrt(k)``.
 
@@ -228,6 +235,10 @@ class UASPair(ErrorPair):
         quadrature), and inputs aligned on a few channels reach it.
         """
         names = list(names)
+        dead = [n for n in names if not np.isfinite(self.edge[self.signal_names.index(n)])]
+        if dead:
+            raise ConfigError(f"disturbance channel(s) {dead} have no effect on this loop (e.g. turbulence "
+                              "'none'); leave them out of the searched signals")
         scale = 1.0 / np.sqrt(len(names))
         return {n: (-scale * self.edge[self.signal_names.index(n)], scale * self.edge[self.signal_names.index(n)])
                 for n in names}
@@ -243,13 +254,18 @@ class UASPair(ErrorPair):
                             heading=0.0, steady_wind=d[:, :, :3], turbulence_noise=d[:, :, 3:6],
                             sensor_noise=d[:, :, 6:])
 
-    def validity(self, xs, us) -> tuple[np.ndarray, np.ndarray]:
+    def validity(self, xs, us, alive=None) -> tuple[np.ndarray, np.ndarray]:
         """The valid prefix (batch, steps) and why it ended (batch,), from the sampled ``x_bar`` and
         ``u_bar`` of the reference loop (``xs[0], us[0]``) and of the model loop (``xs[1], us[1]``,
-        if any): finite, the reference inside H, the model's scheduling inside its bounds."""
+        if any): both loops finite, within the divergence limits and, where ``alive`` (the loops'
+        ``Segment.alive`` masks) is given, not yet diverged (a diverged loop's state is frozen);
+        the reference inside H; the model's scheduling inside its bounds."""
+        from lftgym.systems.uas.closed_loop import DIVERGENCE_LIMITS
         z = uas_absolute(self.reference, xs[0], us[0], self._cols)
         inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
-        finite = np.logical_and.reduce([np.all(np.isfinite(x), axis=2) for x in xs])
+        finite = np.logical_and.reduce([np.all(np.abs(x) < DIVERGENCE_LIMITS, axis=2) for x in xs])
+        if alive is not None:
+            finite &= np.logical_and.reduce(list(alive))
         checks = [("diverged", finite), ("left_envelope", inside)]
         if self._bounds is not None:
             rho = self._rho(xs[1], us[1])
@@ -259,14 +275,15 @@ class UASPair(ErrorPair):
     def advance(self, state, signals, start, noise):
         ref_state, ref_seg = self._run(self.reference, state["ref"], signals, start)
         new_state, dy, diverged = {"ref": ref_state}, ref_seg.x_bar, ref_seg.diverged
-        xs, us = [ref_seg.x_bar], [ref_seg.u_bar]
+        xs, us, alive = [ref_seg.x_bar], [ref_seg.u_bar], [ref_seg.alive]
         if self.model is not None:
             mod_state, mod_seg = self._run(self.model, state["mod"], signals, start)
             new_state["mod"], dy = mod_state, ref_seg.x_bar - mod_seg.x_bar
             diverged = diverged | mod_seg.diverged
             xs.append(mod_seg.x_bar)
             us.append(mod_seg.u_bar)
-        valid, reason = self.validity(xs, us)
+            alive.append(mod_seg.alive)
+        valid, reason = self.validity(xs, us, alive)
         z = uas_absolute(self.reference, ref_seg.x_bar, ref_seg.u_bar, self._cols)
         left = ~np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=(1, 2))
         return new_state, PairSegment(dy, signals, diverged & valid[:, -1], left, valid, reason)

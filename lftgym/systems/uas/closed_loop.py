@@ -113,7 +113,8 @@ class Segment:
     ``x_bar(k)`` and ``u_bar(k)`` pair as in eq. (4): ``u_bar(k)`` is held over ``[k, k+1)``;
     ``tracking_error`` is the noise-free error ``T_ref(x - x_ref)`` (12, path-frame positions);
     ``d`` the disturbance applied; ``actuators`` the positions applied over ``[k, k+1)``
-    (absolute); ``reference`` the reference histories; ``diverged`` (batch,).
+    (absolute); ``reference`` the reference histories; ``diverged`` (batch,); ``alive``
+    (batch, steps): the samples before the trajectory diverged (after it, its state is frozen).
     """
 
     x_bar: np.ndarray
@@ -123,6 +124,7 @@ class Segment:
     actuators: np.ndarray
     reference: ref.ReferenceSegment
     diverged: np.ndarray
+    alive: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -398,8 +400,10 @@ class ClosedLoop:
         us = np.empty((batch, steps, 6))
         errs = np.empty((batch, steps, 12))
         acts = np.empty((batch, steps, 4))
+        alive = np.empty((batch, steps), dtype=bool)
         with np.errstate(all="ignore"):
             for j in range(steps):
+                alive[:, j] = ~diverged
                 (x_next, act_next, ctrl_next, eta_next), u_bar, err = self.step(
                     x_bar, act, ctrl, eta, ref_bar=ref_bar[:, j], cos_h=cos_h[:, j], sin_h=sin_h[:, j],
                     noise_path=noise_path[:, j], wind=wind[:, j], drive=drive[:, j])
@@ -419,8 +423,7 @@ class ClosedLoop:
         new_state = LoopState(x_bar=x_bar, actuators=act, controller=ctrl, dryden=eta,
                               reference=ref_state, step=state.step + steps, diverged=diverged)
         return new_state, Segment(x_bar=xs, u_bar=us, tracking_error=errs, d=d, actuators=acts,
-                                  reference=ref_seg,
-                                  diverged=diverged.copy())
+                                  reference=ref_seg, diverged=diverged.copy(), alive=alive)
 
     def simulate(self, *, x0_bar=None, steady_wind, fpa_points, heading_points, duration: float,
                  seed: int | None = None, interpolation: str = "linear") -> Flight:
