@@ -18,6 +18,7 @@ import numpy as np
 
 from agents.base import Agent, CountingEvaluator, check_int
 from lftgym.envs.error_gain import ErrorGain
+from lftgym.envs.gradients import gradient_cost
 from lftgym.envs.pairs import LTIPair, as_discrete
 from lftgym.errors import ConfigError
 from lftgym.statespace import StateSpace
@@ -109,8 +110,13 @@ class Seeded(Agent):
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         from agents import make
 
-        params, model_ratio = model_worst_case(env, self.model, iterations=self.iterations, seed=seed)
         inner = make(self.agent, **self.inner_settings)
+        if self.agent in ("power", "gradient"):
+            need = 1 + gradient_cost(env)
+            if evaluator.remaining < need:
+                raise ConfigError(f"budget {evaluator.budget} is below the seed's run plus one {self.agent} "
+                                  f"iteration ({need} simulations on this env); give at least {need}")
+        params, model_ratio = model_worst_case(env, self.model, iterations=self.iterations, seed=seed)
         evaluator.evaluate(params[None, :])
         if hasattr(inner, "x0"):
             inner.x0 = [float(v) for v in params]

@@ -113,3 +113,14 @@ def test_power_shrinks_iterates_that_leave_the_envelope():
     assert shrunk and all(np.max(np.abs(b.params)) == pytest.approx(0.7 * np.max(np.abs(a.params)))
                           for a, b in shrunk)
     assert any(not e.info["ended"] for e in forwards)
+
+
+def test_seeded_power_refuses_a_budget_without_room_for_an_iteration():
+    from lftgym.envs import lti_error_gain
+    rng = np.random.default_rng(0)
+    A = np.diag([0.9, 0.5])
+    B, C = rng.normal(size=(2, 1)), rng.normal(size=(1, 2))
+    env = lti_error_gain((A, B, C, np.zeros((1, 1))), (0.8 * A, B, C, np.zeros((1, 1))), 4, 3)
+    with pytest.raises(ConfigError, match="seed's run plus one power iteration \\(3 simulations"):
+        agents.make("seeded", agent="power", model="pair").run(env, 2, seed=0)
+    assert agents.make("seeded", agent="power", model="pair").run(env, 3, seed=0).n_simulations == 3
