@@ -289,7 +289,7 @@ def check_batch(values, name: str, width: int, *, rows: int | None = None) -> np
     if arr.shape[0] == 0:
         raise ShapeError(f"{name} is an empty batch; pass at least one row")
     if not np.all(np.isfinite(arr)):
-        raise ShapeError(f"{name} contain NaN or inf; pass finite values in [-1, 1]")
+        raise ShapeError(f"{name}: NaN or inf entries; pass finite values in [-1, 1]")
     return arr
 
 
