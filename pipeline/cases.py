@@ -122,11 +122,12 @@ def state_space_lft(nominal: np.ndarray, nx: int, nu: int, dt: float) -> LFT:
     return LFT(nominal, nx, {}, nu, nominal.shape[0] - nx, dt=dt)
 
 
-def segmentation(cfg: ErrorGainConfig, dt: float, *, horizon_s: float, segment_s: float) -> dict[str, int]:
-    """``n_segments`` and ``segment_steps`` of an error env from the horizon and segment lengths
-    (``cfg``'s, or the case's defaults ``horizon_s`` and ``segment_s``)."""
-    horizon = cfg.horizon_s if cfg.horizon_s is not None else horizon_s
-    segment = cfg.segment_s if cfg.segment_s is not None else segment_s
+def segmentation(cfg: ErrorGainConfig, dt: float, default: tuple[int, int]) -> dict[str, int]:
+    """``n_segments`` and ``segment_steps`` of an error env from ``cfg``'s horizon and segment
+    lengths (s), each defaulting to ``default = (n_segments, segment_steps)``."""
+    n_default, steps_default = default
+    segment = cfg.segment_s if cfg.segment_s is not None else steps_default * dt
+    horizon = cfg.horizon_s if cfg.horizon_s is not None else n_default * steps_default * dt
     steps = max(1, int(round(segment / dt)))
     n = int(round(horizon / (steps * dt)))
     if n < 1:
@@ -274,7 +275,7 @@ class UASCase(Case):
         if unknown:
             raise ConfigError(f"error_gain.signals {unknown} are not channels of the UAS disturbance {names}")
         return ErrorGain(pair=pair, signals=pair.box(chosen), noise_seed=cfg.seed,
-                         **segmentation(cfg, self.dt, horizon_s=60.0, segment_s=5.0))
+                         **segmentation(cfg, self.dt, pair.default_segmentation))
 
     def seed_model(self):
         """The linear closed loop at trim, d (normalised) -> x_bar: the LFT's nominal part."""
@@ -391,7 +392,7 @@ class SmallCase(Case):
                 raise ConfigError(f"error_gain.signals {unknown} are not inputs {list(pair.default_bounds)}")
             signals = {s: pair.default_bounds[s] for s in cfg.signals}
         return ErrorGain(pair=pair, signals=signals, noise_seed=cfg.seed,
-                         **segmentation(cfg, self.dt, horizon_s=6 * 50 * self.dt, segment_s=50 * self.dt))
+                         **segmentation(cfg, self.dt, (6, 50)))
 
     def closed_loop(self, lft: LFT) -> LFT:
         """Open loop: the model's LFT itself, from u (= d) to y."""

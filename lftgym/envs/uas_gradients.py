@@ -19,7 +19,6 @@ from __future__ import annotations
 import numpy as np
 
 from lftgym.envs.pairs import PairTrajectory
-from lftgym.envs.uas_pair import uas_absolute
 
 
 def loop_sizes(loop) -> tuple[int, int, int, int]:
@@ -114,20 +113,13 @@ class UASAdjoint:
                 states.append(hist)
                 xs.append(x_hist)
                 us.append(u_hist)
-        valid, diverged, reason = self._validity(xs, us)
+        valid, reason, left = pair.validity(xs, us)
+        diverged = np.zeros(batch, dtype=bool)                  # a diverging row has ended instead
         dy = xs[0] - xs[1] if len(xs) > 1 else xs[0]
         dy = np.where(valid[:, :, None], dy, 0.0)
-        z = uas_absolute(pair.reference, xs[0], us[0], pair._cols)
-        left = ~np.all((z >= pair.envelope.lower) & (z <= pair.envelope.upper), axis=(1, 2))
         return PairTrajectory(np.where(valid[:, :, None], d, 0.0), dy,
                               {"states": states, "reference": (ref_bar, cos_h, sin_h), "d": d},
                               diverged, left, noise, valid, reason)
-
-    def _validity(self, xs, us) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The valid prefix and its end's reason (:meth:`UASPair.validity`: it ends where a loop
-        leaves the divergence limits) and the diverged flags (none: such a row has ended)."""
-        valid, reason = self.pair.validity(xs, us)
-        return valid, np.zeros(valid.shape[0], dtype=bool), reason
 
     def adjoint(self, trajectory: PairTrajectory, cotangent: np.ndarray) -> np.ndarray:
         """Reverse recursion through the complex-step Jacobians of :func:`loop_step`, per loop:

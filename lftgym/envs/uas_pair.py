@@ -235,13 +235,13 @@ class UASPair(ErrorPair):
         quadrature), and inputs aligned on a few channels reach it.
         """
         names = list(names)
-        dead = [n for n in names if not np.isfinite(self.edge[self.signal_names.index(n)])]
+        edge = dict(zip(self.signal_names, self.edge))
+        dead = [n for n in names if not np.isfinite(edge[n])]
         if dead:
             raise ConfigError(f"disturbance channel(s) {dead} have no effect on this loop (e.g. turbulence "
                               "'none'); leave them out of the searched signals")
         scale = 1.0 / np.sqrt(len(names))
-        return {n: (-scale * self.edge[self.signal_names.index(n)], scale * self.edge[self.signal_names.index(n)])
-                for n in names}
+        return {n: (-scale * edge[n], scale * edge[n]) for n in names}
 
     def initial(self, batch):
         state = {"ref": self.reference.initial_state(batch)}
@@ -254,8 +254,9 @@ class UASPair(ErrorPair):
                             heading=0.0, steady_wind=d[:, :, :3], turbulence_noise=d[:, :, 3:6],
                             sensor_noise=d[:, :, 6:])
 
-    def validity(self, xs, us, alive=None) -> tuple[np.ndarray, np.ndarray]:
-        """The valid prefix (batch, steps) and why it ended (batch,), from the sampled ``x_bar`` and
+    def validity(self, xs, us, alive=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The valid prefix (batch, steps), why it ended (batch,) and whether the reference left H
+        at any sample (batch,, information only), from the sampled ``x_bar`` and
         ``u_bar`` of the reference loop (``xs[0], us[0]``) and of the model loop (``xs[1], us[1]``,
         if any): both loops finite, within the divergence limits and, where ``alive`` (the loops'
         ``Segment.alive`` masks) is given, not yet diverged (a diverged loop's state is frozen);
@@ -270,7 +271,8 @@ class UASPair(ErrorPair):
         if self._bounds is not None:
             rho = self._rho(xs[1], us[1])
             checks.append(("scheduling", np.all((rho >= self._bounds[0]) & (rho <= self._bounds[1]), axis=2)))
-        return first_invalid(checks)
+        valid, reason = first_invalid(checks)
+        return valid, reason, ~inside.all(axis=1)
 
     def advance(self, state, signals, start, noise):
         ref_state, ref_seg = self._run(self.reference, state["ref"], signals, start)
@@ -283,9 +285,7 @@ class UASPair(ErrorPair):
             xs.append(mod_seg.x_bar)
             us.append(mod_seg.u_bar)
             alive.append(mod_seg.alive)
-        valid, reason = self.validity(xs, us, alive)
-        z = uas_absolute(self.reference, ref_seg.x_bar, ref_seg.u_bar, self._cols)
-        left = ~np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=(1, 2))
+        valid, reason, left = self.validity(xs, us, alive)
         return new_state, PairSegment(dy, signals, diverged & valid[:, -1], left, valid, reason)
 
     def observe(self, state):
