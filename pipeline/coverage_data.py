@@ -22,6 +22,10 @@ The MD of a union of runs is computed exactly from per-run sums: with ``a_ik = |
 every candidate set is scored in O(1). The pair sums cost (total samples)^2 kernel entries, so
 with more than ``md_samples`` samples in the database the MD is taken over every ``stride``-th sample
 of each run (consecutive samples of a flight, one sample time apart, are strongly correlated).
+
+From the selected runs come the SLTV descriptions the IQC analysis is given (:func:`sltv_bounds`):
+ranges over every stored sample and the operating point, rates over samples that are
+consecutive in the simulation only (:func:`increment_bound`).
 """
 
 from __future__ import annotations
@@ -183,3 +187,65 @@ def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: floa
     indices = tuple(candidates[i] for i in chosen[:keep])
     occupied = int(np.count_nonzero(counts[chosen[:keep]].sum(axis=0)))
     return RunSelection(indices, tuple(history[:keep]), rejected, occupied, method, float(min_spread), stride)
+
+
+def increment_bound(runs, steps, of_z) -> np.ndarray:
+    """``max |v(k+1) - v(k)|`` of ``v = of_z(z_bar)`` over samples consecutive in the simulation.
+
+    A pair of stored samples counts only where their simulation steps differ by one, so no
+    increment spans samples removed outside H (or a diverged stretch).
+
+    Parameters
+    ----------
+    runs : list of arrays (n_i, n + nu)
+        ``z_bar`` samples of each run, in time order.
+    steps : list of int arrays (n_i,)
+        Each sample's simulation step (:attr:`pipeline.cases.CoverageData.steps`).
+    of_z : callable
+        ``z_bar (N, n + nu) -> values (N, k)``.
+    """
+    rate = None
+    for z, k in zip(runs, steps):
+        if len(z) < 2:
+            continue
+        consecutive = np.diff(np.asarray(k)) == 1
+        if not consecutive.any():
+            continue
+        inc = np.abs(np.diff(of_z(z), axis=0))[consecutive].max(axis=0)
+        rate = inc if rate is None else np.maximum(rate, inc)
+    if rate is None:
+        raise ConfigError("no two selected samples are consecutive in time: the rate bounds cannot be "
+                          "taken from data; select longer runs (coverage.n_segments, segment_steps)")
+    return rate
+
+
+def sltv_bounds(runs, of_z, names, margin: float) -> dict:
+    """Range and largest increment of each parameter over the selected runs (SLTV descriptions).
+
+    The range is ``[min, max]`` of the parameters over every stored sample of the runs (the
+    samples inside H) and the operating point (``z_bar = 0``, where every falsification run of
+    ``Delta_E`` starts), widened by ``margin * (max - min)`` on both sides; the rate is the largest
+    ``|v(k+1) - v(k)|`` over samples consecutive in the simulation (:func:`increment_bound`),
+    times ``1 + margin``. Each entry records the ``margin``.
+
+    Parameters
+    ----------
+    runs : CoverageData
+        The selected runs (their samples and simulation steps).
+    of_z : callable
+        ``z_bar -> parameters`` (rho = W1 z_bar, eq. (10), or the CFNN's mu = eta(rho), eq. (11)).
+    names : sequence of str
+        Parameter names, in the order of ``of_z``'s columns.
+    margin : float
+        Relative margin (``iqc.margin``).
+    """
+    values = [of_z(z) for z in runs.runs if len(z)]
+    if not values:
+        raise ConfigError("no coverage sample was selected; the parameter bounds cannot be taken from data")
+    trim = of_z(np.zeros((1, runs.runs[0].shape[1])))
+    every = np.concatenate([*values, trim])
+    lo, hi = every.min(axis=0), every.max(axis=0)
+    rate = increment_bound(runs.runs, runs.steps, of_z) * (1.0 + margin)
+    pad = margin * (hi - lo)
+    return {n: {"range": [float(lo[i] - pad[i]), float(hi[i] + pad[i])], "rate": float(rate[i]),
+                "margin": float(margin)} for i, n in enumerate(names)}

@@ -1,7 +1,8 @@
 """The stages of the case study, each cached on disk (:class:`pipeline.cache.StageCache`).
 
-Stages, in data-flow order (each keyed by its settings and the keys of its inputs, so a changed
-setting reruns exactly what depends on it; an interrupted run resumes from the last stored stage):
+Stages, in data-flow order (each keyed by its settings and the refs, key and content digest, of
+its inputs, so a changed setting or a recomputed input reruns exactly what depends on it; an
+interrupted run resumes from the last stored stage):
 
 ``linearize`` (trim, linearisation, ZOH, eq. (4)) -> ``pnlss`` (eqs. (5)-(6)) -> ``lpv`` (eq. (7))
 -> ``lft`` (eq. (2)) -> ``coverage`` (falsification for uniform data, Section VI-2) ->
@@ -32,7 +33,8 @@ from lftgym.systems.small import SmallSystem
 from pipeline.cache import Artefact, CacheWriteError, StageCache
 from pipeline.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.config import StudyConfig
-from pipeline.coverage_data import default_min_spread, select_runs
+from pipeline.child import Child, origin
+from pipeline.coverage_data import default_min_spread, increment_bound, select_runs, sltv_bounds
 from pipeline.report import _beta
 
 log = logging.getLogger("lftgym.pipeline")
@@ -40,17 +42,6 @@ log = logging.getLogger("lftgym.pipeline")
 
 class StageError(LftgymError, RuntimeError):
     """A stage of the study failed; the message names the stage and the module that raised."""
-
-
-def _origin(exc: BaseException) -> str:
-    """The project module (file:line) where an exception was raised."""
-    tb, where = exc.__traceback__, "unknown code"
-    while tb is not None:
-        name = tb.tb_frame.f_code.co_filename
-        if any(part in name for part in ("/lftgym/", "/pipeline/", "/agents/")):
-            where = f"{Path(name).parent.name}/{Path(name).name}:{tb.tb_lineno}"
-        tb = tb.tb_next
-    return where
 
 
 class Study:
@@ -99,7 +90,7 @@ class Study:
         except LftgymError as exc:
             raise StageError(f"stage {name} failed: {exc}") from exc
         except Exception as exc:  # noqa: BLE001 - name the stage and the piece that failed
-            where = _origin(exc)
+            where = origin(exc)
             raise StageError(f"stage {name} failed in {where}: {type(exc).__name__}: {exc}; the stages "
                              f"before it are stored, rerun to resume once it is fixed") from exc
         if not art.from_cache:
@@ -288,7 +279,7 @@ class Study:
             ip, iq, ir, iphi, ith = (states.index(v) for v in ("p", "q", "r", "phi", "theta"))
             x = z + np.concatenate([case.x0, case.u0])
             euler = x[:, ip] + (x[:, iq] * np.sin(x[:, iphi]) + x[:, ir] * np.cos(x[:, iphi])) * np.tan(x[:, ith])
-            rate_check["phi"] = {"rate": float(_increment_bound(selected.runs, selected.steps,
+            rate_check["phi"] = {"rate": float(increment_bound(selected.runs, selected.steps,
                                                                 lambda v: v[:, [iphi]])[0]),
                                  "p_max_dt": float(np.abs(x[:, ip]).max() * case.dt),
                                  "phi_dot_max_dt": float(np.abs(euler).max() * case.dt)}
@@ -353,7 +344,7 @@ class Study:
             of_z = enc
             env_model = (r["lpv"], _scheduling(enc))
             key = self.stages[f"cfnn-m{m}"]["ref"]
-        bounds = _trajectory_bounds(runs, of_z, lft.block_names, self.config.iqc.margin)
+        bounds = sltv_bounds(runs, of_z, lft.block_names, self.config.iqc.margin)
         return {"lft": lft, "env_model": env_model, "bounds": bounds, "key": key}
 
     def _run_agent(self, env, name: str, budget: int, seed: int, model=None) -> dict:
@@ -383,6 +374,7 @@ class Study:
         limits = (np.array([b["range"][0] for b in bounds.values()]),
                   np.array([b["range"][1] for b in bounds.values()])) if bounds else None
         out: dict[str, dict] = {}
+        seed_model = case.seed_model() if c.model_seed else None
         for kind in [k for k in ("iqc", "eom") if k in c.pairs]:          # iqc first: eom may repeat it
             if kind not in case.pair_kinds:
                 out[kind] = {**out[case.pair_kinds[0]], "same_as": case.pair_kinds[0]}
@@ -390,7 +382,6 @@ class Study:
             env = case.error_env(model["env_model"], c, kind=kind, scheduling_bounds=limits)
             entry = {"agent": c.agent, "model_seed": c.model_seed, "budget": c.budget,
                      "horizon_s": env.horizon * case.dt}
-            seed_model = case.seed_model() if c.model_seed else None
             for prefix, name in (("agent", c.agent), ("mc", "monte-carlo" if c.monte_carlo else None)):
                 if name is None:
                     continue
@@ -416,9 +407,10 @@ class Study:
     def _parallel_stages(self, stages: dict[str, tuple], workers: int) -> dict[str, Any]:
         """Independent stages ``name -> (settings, compute, inputs)``, up to ``workers`` at once.
 
-        Cached stages are read; the others run in child processes (forked, single-threaded BLAS)
-        and are stored as they end. A failure stops the others and raises :class:`StageError`
-        (the stages stored so far are kept). Returns ``name -> value``.
+        Cached stages are read; the others run in forked child processes (with the parent's BLAS
+        threads: ``python -m pipeline`` sets one) and are stored as they end. A failure stops the
+        others and raises :class:`StageError` (the stages stored so far are kept). Returns
+        ``name -> value``.
         """
         values: dict[str, Any] = {}
         pending, running = [], {}
@@ -434,7 +426,7 @@ class Study:
                 while pending and len(running) < max(1, workers):
                     name, key, compute = pending.pop(0)
                     log.info("stage %s: started", name)
-                    running[name] = (key, _Child(compute))
+                    running[name] = (key, Child(compute))
                 for name, (key, child) in list(running.items()):
                     out = child.poll()
                     if out is None:
@@ -513,7 +505,7 @@ class Study:
                     elif len(running) < c.workers:
                         log.info("stage %s: started", name)
                         b = beta if label == "error" else None
-                        running[job] = (name, key, beta, _Child(lambda m=m, b=b: self._iqc(case, models[m], b)))
+                        running[job] = (name, key, beta, Child(lambda m=m, b=b: self._iqc(case, models[m], b)))
                         pending.remove(job)
                 for job, (name, key, beta, child) in list(running.items()):
                     out = child.poll()
@@ -531,7 +523,7 @@ class Study:
         return {job: done[job] for job in jobs}
 
     def _iqc_outcome(self, name: str, key: str, beta: float | None, out, seconds: float) -> dict:
-        """The entry of an analysis that ended (``out`` from :meth:`_Child.poll`) or ran out of time
+        """The entry of an analysis that ended (``out`` from :meth:`pipeline.child.Child.poll`) or ran out of time
         (``out`` None); stored unless it failed (a timeout marked ``time_limited``).
 
         Raises
@@ -590,112 +582,6 @@ def _iqc_summary(result) -> dict:
             "message": result.message, "lmi_dim": result.lmi_dim}
 
 
-def _child(fn, queue, parent: int) -> None:
-    import os
-    import threading
-
-    def watchdog() -> None:           # end with the parent, also when it is killed without cleanup
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watchdog, daemon=True).start()
-    try:
-        queue.put(("ok", fn()))
-    except BaseException as exc:  # noqa: BLE001 - handed to the parent, which re-raises
-        queue.put(("error", f"{type(exc).__name__} in {_origin(exc)}: {exc}"))
-
-
-class _Child:
-    """``fn()`` in a forked child process, polled without blocking."""
-
-    def __init__(self, fn: Callable[[], dict]) -> None:
-        import multiprocessing as mp
-        import os
-        ctx = mp.get_context("fork")
-        self.queue = ctx.Queue()
-        self.proc = ctx.Process(target=_child, args=(fn, self.queue, os.getpid()), daemon=True)
-        self.start = time.perf_counter()
-        self.proc.start()
-
-    def poll(self) -> tuple[str, Any] | None:
-        """``("ok", value)`` or ``("error", message)`` once it has ended, else None."""
-        import queue as queues
-        alive = self.proc.is_alive()
-        try:
-            return self.queue.get(timeout=0.0 if alive else 1.0)
-        except queues.Empty:
-            return None if alive else ("error", f"the child process ended without a result "
-                                                f"(exit code {self.proc.exitcode}; out of memory?)")
-
-    def stop(self) -> None:
-        if self.proc.is_alive():
-            self.proc.terminate()
-        self.proc.join()
-
-
 def _scheduling(of_z: Callable[[np.ndarray], np.ndarray]):
     """A scheduling map ``(x_bar, u_bar) -> parameters`` from a map of ``z_bar = [x_bar; u_bar]``."""
     return lambda x, u: of_z(np.concatenate([x, u], axis=-1))
-
-
-def _increment_bound(runs, steps, of_z) -> np.ndarray:
-    """``max |v(k+1) - v(k)|`` of ``v = of_z(z_bar)`` over samples consecutive in the simulation.
-
-    A pair of stored samples counts only where their simulation steps differ by one, so no
-    increment spans samples removed outside H (or a diverged stretch).
-
-    Parameters
-    ----------
-    runs : list of arrays (n_i, n + nu)
-        ``z_bar`` samples of each run, in time order.
-    steps : list of int arrays (n_i,)
-        Each sample's simulation step (:attr:`pipeline.cases.CoverageData.steps`).
-    of_z : callable
-        ``z_bar (N, n + nu) -> values (N, k)``.
-    """
-    rate = None
-    for z, k in zip(runs, steps):
-        if len(z) < 2:
-            continue
-        consecutive = np.diff(np.asarray(k)) == 1
-        if not consecutive.any():
-            continue
-        inc = np.abs(np.diff(of_z(z), axis=0))[consecutive].max(axis=0)
-        rate = inc if rate is None else np.maximum(rate, inc)
-    if rate is None:
-        raise ConfigError("no two selected samples are consecutive in time: the rate bounds cannot be "
-                          "taken from data; select longer runs (coverage.n_segments, segment_steps)")
-    return rate
-
-
-def _trajectory_bounds(runs, of_z, names, margin: float) -> dict:
-    """Range and largest increment of each parameter over the selected runs (SLTV descriptions).
-
-    The range is ``[min, max]`` of the parameters over every stored sample of the runs (the
-    samples inside H) and the operating point (``z_bar = 0``, where every falsification run of
-    ``Delta_E`` starts), widened by ``margin * (max - min)`` on both sides; the rate is the largest
-    ``|v(k+1) - v(k)|`` over samples consecutive in the simulation (:func:`_increment_bound`),
-    times ``1 + margin``. Each entry records the ``margin``.
-
-    Parameters
-    ----------
-    runs : CoverageData
-        The selected runs (their samples and simulation steps).
-    of_z : callable
-        ``z_bar -> parameters`` (rho = W1 z_bar, eq. (10), or the CFNN's mu = eta(rho), eq. (11)).
-    names : sequence of str
-        Parameter names, in the order of ``of_z``'s columns.
-    margin : float
-        Relative margin (``iqc.margin``).
-    """
-    values = [of_z(z) for z in runs.runs if len(z)]
-    if not values:
-        raise ConfigError("no coverage sample was selected; the parameter bounds cannot be taken from data")
-    trim = of_z(np.zeros((1, runs.runs[0].shape[1])))
-    every = np.concatenate([*values, trim])
-    lo, hi = every.min(axis=0), every.max(axis=0)
-    rate = _increment_bound(runs.runs, runs.steps, of_z) * (1.0 + margin)
-    pad = margin * (hi - lo)
-    return {n: {"range": [float(lo[i] - pad[i]), float(hi[i] + pad[i])], "rate": float(rate[i]),
-                "margin": float(margin)} for i, n in enumerate(names)}

@@ -1,5 +1,5 @@
 """Parameter and rate bounds for the IQC from coverage runs: increments only between samples that
-are consecutive in the simulation (pipeline.study._trajectory_bounds)."""
+are consecutive in the simulation (pipeline.coverage_data.sltv_bounds)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from lftgym.errors import ConfigError
 from pipeline.cases import CoverageData
-from pipeline.study import _increment_bound, _trajectory_bounds
+from pipeline.coverage_data import increment_bound, sltv_bounds
 
 
 def _database(runs: list[np.ndarray], steps: list[np.ndarray]) -> CoverageData:
@@ -28,7 +28,7 @@ def test_a_run_that_leaves_and_reenters_h_counts_only_consecutive_increments():
     z, inside = _leaves_and_reenters()
     assert np.any(np.diff(np.flatnonzero(inside)) > 1)          # it does leave and come back
     runs, steps = [z[inside]], [np.flatnonzero(inside)]
-    bounds = _trajectory_bounds(_database(runs, steps), lambda v: v, ["x", "y"], 0.0)
+    bounds = sltv_bounds(_database(runs, steps), lambda v: v, ["x", "y"], 0.0)
     # Increments over pairs (k, k + 1) both inside H, from the full simulation.
     pairs = inside[1:] & inside[:-1]
     expected = np.abs(np.diff(z, axis=0))[pairs].max(axis=0)
@@ -47,8 +47,8 @@ def test_a_run_that_leaves_and_reenters_h_counts_only_consecutive_increments():
 def test_margin_widens_range_and_rate_and_is_recorded():
     z, inside = _leaves_and_reenters()
     db = _database([z[inside]], [np.flatnonzero(inside)])
-    plain = _trajectory_bounds(db, lambda v: v, ["x", "y"], 0.0)["x"]
-    wide = _trajectory_bounds(db, lambda v: v, ["x", "y"], 0.1)["x"]
+    plain = sltv_bounds(db, lambda v: v, ["x", "y"], 0.0)["x"]
+    wide = sltv_bounds(db, lambda v: v, ["x", "y"], 0.1)["x"]
     width = plain["range"][1] - plain["range"][0]
     assert wide["range"] == pytest.approx([plain["range"][0] - 0.1 * width, plain["range"][1] + 0.1 * width])
     assert wide["rate"] == pytest.approx(1.1 * plain["rate"]) and wide["margin"] == 0.1
@@ -58,16 +58,16 @@ def test_rates_over_several_runs_and_no_consecutive_pair_is_an_error():
     a = np.array([[0.0], [1.0], [1.5], [9.0]])
     b = np.array([[5.0], [3.0]])
     # run a: steps 0, 1, 2 then 7 (gap); run b: steps 4, 5
-    rate = _increment_bound([a, b], [np.array([0, 1, 2, 7]), np.array([4, 5])], lambda v: v)
+    rate = increment_bound([a, b], [np.array([0, 1, 2, 7]), np.array([4, 5])], lambda v: v)
     np.testing.assert_allclose(rate, [2.0])
     with pytest.raises(ConfigError, match="consecutive"):
-        _increment_bound([a], [np.array([0, 2, 4, 6])], lambda v: v)
+        increment_bound([a], [np.array([0, 2, 4, 6])], lambda v: v)
 
 
 def test_range_includes_the_operating_point():
     """Every falsification run starts at trim (z_bar = 0): the range covers the parameters there."""
     run = np.array([[1.0, -3.0], [1.5, -2.0], [2.0, -2.5]])
-    bounds = _trajectory_bounds(_database([run], [np.arange(3)]), lambda v: v + np.array([0.0, 0.5]),
+    bounds = sltv_bounds(_database([run], [np.arange(3)]), lambda v: v + np.array([0.0, 0.5]),
                                 ["a", "b"], 0.0)
     assert bounds["a"]["range"] == [0.0, 2.0]
     assert bounds["b"]["range"] == [-2.5, 0.5]

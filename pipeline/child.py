@@ -1,0 +1,65 @@
+"""A function run in a forked child process and polled without blocking (the study's side-by-side
+stages: falsification searches and IQC analyses), and where in the project an exception arose.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def origin(exc: BaseException) -> str:
+    """The project module (file:line) where an exception was raised."""
+    tb, where = exc.__traceback__, "unknown code"
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename
+        if any(part in name for part in ("/lftgym/", "/pipeline/", "/agents/")):
+            where = f"{Path(name).parent.name}/{Path(name).name}:{tb.tb_lineno}"
+        tb = tb.tb_next
+    return where
+
+
+def _child(fn, queue, parent: int) -> None:
+    import os
+    import threading
+
+    def watchdog() -> None:           # end with the parent, also when it is killed without cleanup
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watchdog, daemon=True).start()
+    try:
+        queue.put(("ok", fn()))
+    except BaseException as exc:  # noqa: BLE001 - handed to the parent, which re-raises
+        queue.put(("error", f"{type(exc).__name__} in {origin(exc)}: {exc}"))
+
+
+class Child:
+    """``fn()`` in a forked child process, polled without blocking."""
+
+    def __init__(self, fn: Callable[[], dict]) -> None:
+        import multiprocessing as mp
+        import os
+        ctx = mp.get_context("fork")
+        self.queue = ctx.Queue()
+        self.proc = ctx.Process(target=_child, args=(fn, self.queue, os.getpid()), daemon=True)
+        self.start = time.perf_counter()
+        self.proc.start()
+
+    def poll(self) -> tuple[str, Any] | None:
+        """``("ok", value)`` or ``("error", message)`` once it has ended, else None."""
+        import queue as queues
+        alive = self.proc.is_alive()
+        try:
+            return self.queue.get(timeout=0.0 if alive else 1.0)
+        except queues.Empty:
+            return None if alive else ("error", f"the child process ended without a result "
+                                                f"(exit code {self.proc.exitcode}; out of memory?)")
+
+    def stop(self) -> None:
+        if self.proc.is_alive():
+            self.proc.terminate()
+        self.proc.join()
