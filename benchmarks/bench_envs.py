@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = [bench("ErrorGain UAS (25 samples/step)", UAS, args.batch, args.seconds),
             bench("ErrorGain LTI (25 samples/step)", lti_kwargs(), args.batch, args.seconds)]
     print(f"{'environment':34s} {'single steps/s':>15s} {f'batch {args.batch} steps/s':>18s} "
-          f"{'speed-up':>9s} {f'evaluate runs/s':>16s}")
+          f"{'speed-up':>9s} {'evaluate runs/s':>16s}")
     for name, single, batched, runs in rows:
         print(f"{name:34s} {single:15.1f} {batched:18.1f} {batched / single:8.1f}x {runs:16.1f}")
 

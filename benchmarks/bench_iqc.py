@@ -16,13 +16,18 @@ Usage::
     python benchmarks/bench_iqc.py --cases case --timeout 600
     python benchmarks/bench_iqc.py --methods kyp frequency --solvers CLARABEL SCS
     python benchmarks/bench_iqc.py --sizes --cases tiny small medium large case
+    python benchmarks/bench_iqc.py --floor --cases large case   # the IPM's arithmetic floor
     git worktree add /tmp/old_tree <commit>             # then, old and new in the same sitting:
     python benchmarks/bench_iqc.py --solvers IPM --methods frequency --cases case --old /tmp/old_tree
 
 With ``--old`` every solve runs twice, with this tree and with the old one (its own
 ``benchmarks/bench_iqc.py`` and its ``pipeline`` first on PYTHONPATH), and a line ``ratio`` gives
 old / new of the total wall time and of the user CPU time of the solve's subprocess (the better
-measure on a shared machine).
+measure on a shared machine). Rows of the IPM also give its Newton iterations (``its``, over every
+round) and the solve's seconds per iteration. ``--floor`` prints, per case, the operations of one
+IPM iteration on the initial grid (:func:`iteration_flops`) and the seconds they
+take at least at this machine's peak rate (a large ``dgemm``, one thread): the floor that no
+tuning of the iteration's code can pass.
 """
 
 from __future__ import annotations
@@ -73,7 +78,7 @@ def run_one(name: str, solver: str, method: str) -> dict:
     return dict(gamma=res.gamma, verified=res.verified, status=res.status, dim=res.lmi_dim,
                 nvar=res.n_variables, asm=res.assembly_time, solve=res.solve_time,
                 verify=res.verify_time, total=time.perf_counter() - t0, nfreq=res.n_frequencies,
-                solver_status=res.solver_status)
+                solver_status=res.solver_status, iterations=res.ipm_iterations)
 
 
 def sizes(name: str) -> str:
@@ -88,6 +93,69 @@ def sizes(name: str) -> str:
     n_p = aug.nX * (aug.nX + 1) // 2
     return (f"{name:7s} states {aug.nX:4d} (plant {aug.sig.nx}) inputs {aug.sig.nU:4d} LMI dim {aug.dim:4d} "
             f"multiplier vars {n_mult:6d} P vars {n_p:6d} numpy assembly {t_asm:.3f} s")
+
+
+def iteration_flops(problem) -> dict[str, float]:
+    """Real floating-point operations of one iteration of :func:`pipeline.iqc.ipm.solve_grid`, by kernel.
+
+    Counted as the dense products the iteration takes (a complex multiply-add is 8 operations,
+    a Hermitian eigen-decomposition ``16/3 n^3``, a Cholesky factor ``n^3 / 3``): the Schur
+    complement's ``U`` and ``V`` and its products per pair of classes, the three ``A(x)`` and
+    three ``A*(R)`` (residual and two directions), the ``S^-1 R Z`` products of the predictor and
+    the corrector, the factors and inverses of ``S`` and ``Z`` (and the factors that accept their
+    update), the four step lengths and the
+    Cholesky factor of the Schur complement. Divided by the machine's rate it is a floor on the
+    seconds of an iteration.
+    """
+    out = dict.fromkeys(["schur U V", "schur pairs", "apply adjoint", "directions", "factors",
+                         "step lengths", "schur solve"], 0.0)
+    for b in problem.blocks:
+        K, n = b.base.shape[0], b.base.shape[1]
+        nz = b.Yall.shape[1]
+        out["schur U V"] += 2 * K * 8 * (nz * n * n + nz * nz * n)
+        parts = [c for t in b.terms for c in t.classes]
+        for a, ca in enumerate(parts):
+            for cb in parts[:a + 1]:
+                rows = 2 * K * len(ca.placements) * len(cb.placements)
+                out["schur pairs"] += 2 * rows * (ca.size * cb.size) ** 2
+        out["apply adjoint"] += 6 * K * 8 * (nz * n * n + sum(t.nz ** 2 * n for t in b.terms))
+        out["directions"] += 12 * K * 8 * n ** 3
+        out["factors"] += 2 * K * 8 * (n ** 3 / 3 + n ** 3 / 3 + n ** 3 / 3) + K * 8 * n ** 3
+        out["step lengths"] += 4 * K * (2 * 8 * n ** 3 + 16 / 3 * n ** 3)
+    out["schur solve"] = problem.n_var ** 3 / 3
+    return out
+
+
+def peak_rate() -> float:
+    """Floating-point operations per second of a 2000 x 2000 ``dgemm`` (best of three)."""
+    import numpy as np
+
+    a = np.random.default_rng(0).random((2000, 2000))
+    best = min(_timed(lambda: a @ a) for _ in range(3))
+    return 2 * 2000 ** 3 / best
+
+
+def _timed(f) -> float:
+    t0 = time.perf_counter()
+    f()
+    return time.perf_counter() - t0
+
+
+def floor(name: str, rate: float) -> str:
+    """Operations of one IPM iteration of a case on its initial grid, and their seconds at ``rate``."""
+    from pipeline.iqc import frequency as fd
+    from pipeline.iqc import ipm
+    from pipeline.iqc.analysis import assemble
+
+    lft, unc, signals = build(name)
+    aug, mults, terms, cons = assemble(lft, unc, signals=signals)
+    omegas = fd.initial_grid(aug, 24)
+    problem = ipm.GridTemplate(aug, terms, cons, 1e-6).problem(fd.responses(aug, omegas))
+    flops = iteration_flops(problem)
+    total = sum(flops.values())
+    parts = ", ".join(f"{k} {v / 1e9:.2f}" for k, v in flops.items())
+    return (f"{name:7s} {len(omegas)} frequencies, {problem.n_var} variables: {total / 1e9:.2f} GFLOP "
+            f"per iteration ({parts}); at {rate / 1e9:.1f} GFLOP/s at least {total / rate:.3f} s")
 
 
 def combinations(methods: list[str], solvers: list[str]) -> list[tuple[str, str]]:
@@ -114,6 +182,8 @@ def main() -> None:
     ap.add_argument("--max-memory-gb", type=float, default=6.0,
                     help="address-space limit of each solve's subprocess (the machine is shared)")
     ap.add_argument("--sizes", action="store_true", help="only print the SDP sizes of the cases")
+    ap.add_argument("--floor", action="store_true",
+                    help="only print the operations of one IPM iteration and their least time")
     ap.add_argument("--old", metavar="TREE", help="also run every solve with the checkout at TREE "
                     "(e.g. a git worktree of an earlier commit) and print old / new")
     ap.add_argument("--one", nargs=3, metavar=("CASE", "SOLVER", "METHOD"), help=argparse.SUPPRESS)
@@ -121,6 +191,11 @@ def main() -> None:
     if args.sizes:
         for name in args.cases:
             print(sizes(name))
+        return
+    if args.floor:
+        rate = peak_rate()
+        for name in args.cases:
+            print(floor(name, rate))
         return
     if args.one:
         print(json.dumps(run_one(*args.one)))
@@ -167,9 +242,11 @@ def _run(name: str, method: str, solver: str, args, tree: str | None) -> tuple[f
               f"{time.perf_counter() - t0:8.1f} {'-':>10s}  {err}", flush=True)
         return None
     gamma = f"{r['gamma']:.6f}" if r["gamma"] is not None else "None"
+    its = r.get("iterations") or 0  # an older tree's rows may not have it
+    per = f", {its} its, {r['solve'] / its:.3f} s/it" if its else ""
     print(f"{name:7s} {method:9s} {label:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
           f"{r['solve']:8.2f} {r['verify']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
-          f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''})", flush=True)
+          f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''}{per})", flush=True)
     return r["total"], cpu
 
 

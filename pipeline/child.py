@@ -63,3 +63,50 @@ class Child:
         if self.proc.is_alive():
             self.proc.terminate()
         self.proc.join()
+
+
+class Children:
+    """Up to ``workers`` :class:`Child` processes at once, each under a tag; all stopped on exit.
+
+    Use as a context manager: :meth:`start` while :meth:`free`, then :meth:`ended` for those
+    that have finished (or run past ``time_limit`` seconds, which are stopped and reported with
+    ``out = None``).
+    """
+
+    def __init__(self, workers: int, time_limit: float | None = None) -> None:
+        self.workers, self.time_limit = max(1, workers), time_limit
+        self.running: dict[Any, Child] = {}
+
+    def __enter__(self) -> Children:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for child in self.running.values():
+            child.stop()
+
+    def __len__(self) -> int:
+        return len(self.running)
+
+    def free(self) -> bool:
+        """Whether another child may start."""
+        return len(self.running) < self.workers
+
+    def start(self, tag, fn: Callable[[], Any]) -> None:
+        """Run ``fn()`` in a new child process under ``tag``."""
+        self.running[tag] = Child(fn)
+
+    def ended(self) -> list[tuple[Any, tuple[str, Any] | None, float]]:
+        """``(tag, out, seconds)`` of the children that ended since the last call (``out`` of
+        :meth:`Child.poll`, None past the time limit); waits 0.2 s first when none has."""
+        out = []
+        for tag, child in list(self.running.items()):
+            result = child.poll()
+            seconds = time.perf_counter() - child.start
+            if result is None and (self.time_limit is None or seconds < self.time_limit):
+                continue
+            child.stop()
+            del self.running[tag]
+            out.append((tag, result, seconds))
+        if not out and self.running:
+            time.sleep(0.2)
+        return out

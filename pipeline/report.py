@@ -427,7 +427,11 @@ def _table_iii(res: dict) -> list[str]:
                  f"| {_s(w['seconds'])} / {_s(n['seconds'])} |")
     notes = [f"- {key}: {entry['message']}" for key, entry in sorted(res["iqc"].items())
              if entry.get("message") and not entry.get("verified")]
+    raised = [f"- {key}: {entry['message']}" for key, entry in sorted(res["iqc"].items())
+              if entry.get("above_grid_optimum")]
     L += [""] + (["Analyses without a verified gamma:", ""] + notes + [""] if notes else [])
+    L += ["Gammas verified only above their grid optimum (looser than the analysis can give with "
+          "more refinement rounds, iqc.max_rounds):", ""] + raised + [""] if raised else []
     return L
 
 

@@ -33,7 +33,7 @@ from lftgym.systems.small import SmallSystem
 from pipeline.cache import Artefact, CacheWriteError, StageCache
 from pipeline.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.config import StudyConfig
-from pipeline.child import Child, origin
+from pipeline.child import Children, origin
 from pipeline.coverage_data import default_min_spread, increment_bound, select_runs, sltv_bounds
 from pipeline.report import _beta
 
@@ -413,7 +413,7 @@ class Study:
         ``name -> value``.
         """
         values: dict[str, Any] = {}
-        pending, running = [], {}
+        pending = []
         for name, (settings, compute, inputs) in stages.items():
             key, art = self.cache.lookup(name, settings, inputs)
             if art is not None:
@@ -421,31 +421,20 @@ class Study:
                 self.stages[name] = art.entry()
             else:
                 pending.append((name, key, compute))
-        try:
-            while pending or running:
-                while pending and len(running) < max(1, workers):
+        with Children(workers) as children:
+            while pending or children:
+                while pending and children.free():
                     name, key, compute = pending.pop(0)
                     log.info("stage %s: started", name)
-                    running[name] = (key, Child(compute))
-                for name, (key, child) in list(running.items()):
-                    out = child.poll()
-                    if out is None:
-                        continue
-                    child.stop()
-                    del running[name]
+                    children.start((name, key), compute)
+                for (name, key), out, seconds in children.ended():
                     if out[0] == "error":
                         raise StageError(f"stage {name} failed: {out[1]}; the stages before it are stored, "
                                          "rerun to resume once it is fixed")
-                    seconds = time.perf_counter() - child.start
                     art = self.cache.save(name, key, out[1], seconds=seconds)
                     log.info("stage %s: done in %.1f s", name, seconds)
                     values[name] = out[1]
                     self.stages[name] = art.entry()
-                if running:
-                    time.sleep(0.2)
-        finally:
-            for _, child in running.values():
-                child.stop()
         return values
 
     def _iqc_stages(self, case: Case, models: dict, analysed: list[int], errors: dict, settings: dict) -> dict:
@@ -476,9 +465,9 @@ class Study:
         jobs = [(m, label) for m in analysed for label in ("nominal", "error")]
         done: dict = {}
         looked_up: dict = {}                           # job -> (key, artefact or None), once each
-        pending, running = sorted(jobs, key=lambda job: -models[job[0]]["lft"].size), {}
-        try:
-            while pending or running:
+        pending = sorted(jobs, key=lambda job: -models[job[0]]["lft"].size)
+        with Children(c.workers, c.timeout_s) as children:
+            while pending or children:
                 for job in list(pending):
                     m, label = job
                     beta = _beta(errors[m])            # the larger of the agent and MC bounds
@@ -502,24 +491,13 @@ class Study:
                         done[job] = art.value
                         self.stages[name] = art.entry()
                         pending.remove(job)
-                    elif len(running) < c.workers:
+                    elif children.free():
                         log.info("stage %s: started", name)
                         b = beta if label == "error" else None
-                        running[job] = (name, key, beta, Child(lambda m=m, b=b: self._iqc(case, models[m], b)))
+                        children.start((job, name, key, beta), lambda m=m, b=b: self._iqc(case, models[m], b))
                         pending.remove(job)
-                for job, (name, key, beta, child) in list(running.items()):
-                    out = child.poll()
-                    seconds = time.perf_counter() - child.start
-                    if out is None and (c.timeout_s is None or seconds < c.timeout_s):
-                        continue
-                    child.stop()
-                    del running[job]
+                for (job, name, key, beta), out, seconds in children.ended():
                     done[job] = self._iqc_outcome(name, key, beta, out, seconds)
-                if running:
-                    time.sleep(0.2)
-        finally:
-            for *_, child in running.values():
-                child.stop()
         return {job: done[job] for job in jobs}
 
     def _iqc_outcome(self, name: str, key: str, beta: float | None, out, seconds: float) -> dict:
@@ -578,8 +556,10 @@ class Study:
 
 
 def _iqc_summary(result) -> dict:
+    from pipeline.iqc.analysis import BACKOFF_LIMIT
     return {"gamma": result.gamma, "verified": result.verified, "status": result.status,
-            "message": result.message, "lmi_dim": result.lmi_dim}
+            "message": result.message, "lmi_dim": result.lmi_dim, "backoff": result.backoff,
+            "above_grid_optimum": result.verified and result.backoff > BACKOFF_LIMIT}
 
 
 def _scheduling(of_z: Callable[[np.ndarray], np.ndarray]):

@@ -97,6 +97,7 @@ def test_ipm_matches_clarabel_on_the_grid_and_is_verified():
     ref = analyze(lft, unc, solver="CLARABEL", signals=signals, method="frequency")
     res = analyze(lft, unc, solver="IPM", signals=signals, method="frequency")
     assert ref.verified and res.verified
+    assert ref.ipm_iterations == 0 and res.ipm_iterations > 0
     assert res.gamma_solver == pytest.approx(ref.gamma_solver, rel=1e-5)
     assert res.gamma == pytest.approx(ref.gamma, rel=1e-3)
 
@@ -205,3 +206,22 @@ def test_screened_round_is_refined_early_or_finished_to_the_cold_optimum():
         else:                        # stopped at the screen's gap and refined from there
             assert not screen[0] and screen[1][1].size
             assert out.gamma2 == pytest.approx(cold.gamma2, rel=2e-3)
+
+
+def test_refinement_that_ends_unverified_is_verified_with_a_wider_back_off():
+    # poles 0.75 e^{+-i}: no pole adds its angle to the grid, so grid = 1 is w = 0 alone and one
+    # round's multipliers (here gamma alone) fail near the resonance; the wide back-offs must
+    # then give a verified gamma above the true gain, and more rounds the tight one
+    a = 0.75 * np.array([[math.cos(1.0), -math.sin(1.0)], [math.sin(1.0), math.cos(1.0)]])
+    G = np.block([[a, np.array([[1.0], [0.0]])], [np.array([[1.0, 0.0, 0.0]])]])
+    lft = LFT(G, 2, {}, 1, 1, dt=1.0)
+    z = np.exp(1j * np.linspace(0.0, np.pi, 200001))
+    dense = np.abs((z - a[0, 0]) / ((z - a[0, 0]) ** 2 + a[1, 0] ** 2)).max()  # C (zI - A)^-1 B
+    loose = analyze(lft, {}, solver="IPM", method="frequency", grid=1, max_rounds=1)
+    assert loose.verified and "raised" in loose.message
+    assert loose.gamma >= dense and loose.gamma_solver < 0.9 * dense
+    normalised = loose.gamma_solver / loose.output_scale
+    assert loose.gamma <= math.sqrt(2 * normalised ** 2 + 1) * loose.output_scale * (1 + 1e-12)
+    tight = analyze(lft, {}, solver="IPM", method="frequency", grid=1, max_rounds=8)
+    assert tight.verified and "raised" not in tight.message
+    assert tight.gamma == pytest.approx(dense, rel=1e-4) and tight.gamma < loose.gamma

@@ -174,3 +174,15 @@ def test_coverage_plot_has_ticks_and_a_colour_bar():
     assert list(grid[-1].get_xticks()) == [0, 0.5, 1] and grid[-1].get_xlabel() == "psi"
     assert grid[0].get_ylabel().startswith("p")          # the scheduling parameters first
     plt.close(fig)
+
+
+def test_table_iii_names_the_gammas_verified_above_their_grid_optimum(tmp_path):
+    res = results()
+    res["iqc"]["0-error"] |= {"above_grid_optimum": True,
+                              "message": "verified with gamma^2 raised 0.98% above the grid optimum"}
+    config = load_config(quick=True)
+    text = write_report(res, config, tmp_path, quick=True)["md"].read_text()
+    assert "Gammas verified only above their grid optimum" in text
+    assert "- 0-error: verified with gamma^2 raised 0.98% above the grid optimum" in text
+    plain = write_report(results(), config, tmp_path / "plain", quick=True)["md"].read_text()
+    assert "Gammas verified only above" not in plain

@@ -38,6 +38,11 @@ IPM = "IPM"
 """The structure-exploiting interior-point method of :mod:`pipeline.iqc.ipm` (frequency route)."""
 _SOLVER_DEFAULTS = {"SCS": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iters": 20000}}
 _BACKOFF = (0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3)
+"""Back-offs ``t`` (verified ``gamma2 (1 + t) + t``) tried at the end of every round of the frequency route."""
+BACKOFF_LIMIT = _BACKOFF[-1]
+"""The largest back-off of a round's check: a gamma verified with a larger one is looser than the grid's."""
+_WIDE_BACKOFF = tuple(float(t) for t in np.geomspace(2e-3, 1.0, 28))
+"""Back-offs tried once the refinement has ended unverified (up to ``2 gamma2 + 1``, in steps of 26 %)."""
 
 
 @dataclass
@@ -68,6 +73,13 @@ class IQCResult:
         inputs, complex Hermitian) for the frequency route.
     n_variables : int
         Number of scalar decision variables of the (last) SDP.
+    backoff : float
+        The ``t`` of the verified point, ``gamma2 = gamma2_solver (1 + t) + t`` in the normalised
+        gamma^2: at most :data:`BACKOFF_LIMIT` unless the refinement ended without one that
+        holds (see ``grid``).
+    ipm_iterations : int
+        Newton iterations of the IPM over every solve of every round (frequency route with
+        ``solver="IPM"``; 0 otherwise).
     multipliers : dict
         Per block or signal name, the multiplier matrices found (``D``, ``G``, ``D2``, ``G2``,
         ``X``, ``x``), made exactly feasible, of the problem with the outputs divided by
@@ -91,6 +103,8 @@ class IQCResult:
     lmi_dim: int = 0
     n_variables: int = 0
     n_frequencies: int = 0
+    backoff: float = 0.0
+    ipm_iterations: int = 0
     multipliers: dict = field(default_factory=dict)
     message: str = ""
     output_scale: float = 1.0
@@ -303,7 +317,10 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
         A larger margin holds between grid points sooner (fewer refinement rounds) at a cost of
         about ``eps / 2`` in the normalised gamma.
     grid, max_rounds : int
-        Frequency route: size of the initial grid and most solves (each ``>= 1``).
+        Frequency route: size of the initial grid and most solves (each ``>= 1``). Each round's
+        gamma is checked with back-offs up to 1e-3 on the normalised gamma^2; if the rounds end
+        without one that holds, the last round's multipliers are checked with back-offs up to
+        ``2 gamma^2 + 1``, and a gamma verified so says by how much it was raised (``message``).
     solver_options : dict, optional
         Passed to ``cvxpy.Problem.solve`` (or to :func:`pipeline.iqc.ipm.solve_grid`).
 
@@ -454,6 +471,7 @@ def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -
     res.solver_status, res.verify_time = status, t_verify
     if verified_g is not None:
         res.gamma, res.verified = math.sqrt(verified_g), True
+        res.backoff = (verified_g - gamma2) / (gamma2 + 1.0)
         res.message = f"margin eps = {margin.value:g}" + (" (re-solved)" if attempt else "")
     else:
         res.message = "; ".join(problems) or f"LMI at the returned point has eigenvalue {lam:.3e} >= 0"
@@ -469,36 +487,36 @@ def _new_frequencies(candidates: np.ndarray, grid: np.ndarray, tol: float = 1e-6
     return np.asarray(out)
 
 
-def _backed_off(aug: Augmented, num_terms, gamma2: float, largest: tuple | None = None
-                ) -> tuple[float | None, tuple]:
-    """The smallest ``gamma2 (1 + t) + t``, t in :data:`_BACKOFF`, whose FDI holds on the whole circle.
+def _backed_off(aug: Augmented, num_terms, gamma2: float, largest: tuple | None = None,
+                ladder: tuple = _BACKOFF) -> tuple[float | None, tuple]:
+    """The smallest ``gamma2 (1 + t) + t``, t in ``ladder``, whose FDI holds on the whole circle.
 
     ``Lambda`` contains ``-gamma2 Phi^* Fd' Fd Phi``, so it only decreases as gamma2 grows: where
-    the largest back-off fails, every smaller one does. No back-off is checked first (it is
-    enough most often), then the largest (a round that needs refining costs two checks instead
-    of eight), then the smallest that holds is found by bisection (three checks more). Returns
-    the verified gamma2 or None, and ``(Q, failing, lam0)`` of
+    the largest back-off fails, every smaller one does. The smallest back-off is checked first
+    (no back-off is enough most often), then the largest (a round that needs refining costs two
+    checks instead of eight), then the smallest that holds is found by bisection (three checks
+    more). Returns the verified gamma2 or None, and ``(Q, failing, lam0)`` of
     :func:`~pipeline.iqc.frequency.fdi_holds` for it (for the largest back-off when none holds).
     Every gamma2 returned passed the check itself. ``largest``: the outcome ``(ok, (Q, failing,
     lam0))`` of the largest back-off's check when already known (a failed one is all it takes).
     """
     if largest is not None and not largest[0]:
         return None, largest[1]
-    ok, best = _check_backoff(aug, num_terms, gamma2, _BACKOFF[0])
+    ok, best = _check_backoff(aug, num_terms, gamma2, ladder[0])
     if ok:
-        return gamma2 * (1 + _BACKOFF[0]) + _BACKOFF[0], best
-    ok, best = largest or _check_backoff(aug, num_terms, gamma2, _BACKOFF[-1])
+        return gamma2 * (1 + ladder[0]) + ladder[0], best
+    ok, best = largest or _check_backoff(aug, num_terms, gamma2, ladder[-1])
     if not ok:
         return None, best
-    lo, hi = 0, len(_BACKOFF) - 1               # _BACKOFF[hi] holds, _BACKOFF[lo] fails
+    lo, hi = 0, len(ladder) - 1                 # ladder[hi] holds, ladder[lo] fails
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        ok, out = _check_backoff(aug, num_terms, gamma2, _BACKOFF[mid])
+        ok, out = _check_backoff(aug, num_terms, gamma2, ladder[mid])
         if ok:
             hi, best = mid, out
         else:
             lo = mid
-    return gamma2 * (1 + _BACKOFF[hi]) + _BACKOFF[hi], best
+    return gamma2 * (1 + ladder[hi]) + ladder[hi], best
 
 
 def _check_backoff(aug: Augmented, num_terms, gamma2: float, t: float) -> tuple[bool, tuple]:
@@ -557,20 +575,21 @@ def _solve_ipm(problem: ipm.GridProblem, restart: ipm.Iterate | None, options: d
         if out.status == "optimal":
             return out
     cold = ipm.solve_grid(problem, verbose=verbose, **opts)
-    return replace(cold, seconds=cold.seconds + (out.seconds if out else 0.0))
+    return replace(cold, seconds=cold.seconds + (out.seconds if out else 0.0),
+                   iterations=cold.iterations + (out.iterations if out else 0))
 
 
 def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_rounds, verbose, t0,
                    base) -> IQCResult:
     omegas = fd.initial_grid(aug, grid)
     t_build, t_solve, t_verify = time.perf_counter() - t0, 0.0, 0.0
-    failing = np.zeros(0)
+    failing, iterations = np.zeros(0), 0
     if solver == IPM:
         t1 = time.perf_counter()
         template, restart = ipm.GridTemplate(aug, terms, cons, eps), None
         phis = np.zeros((0, aug.nX + aug.sig.nU, aug.sig.nU), dtype=complex)
         t_build += time.perf_counter() - t1
-    for _ in range(max_rounds):
+    for round_ in range(max_rounds):
         if solver == IPM:
             t1 = time.perf_counter()
             phis = np.concatenate([phis, fd.responses(aug, omegas[len(phis):])])
@@ -578,6 +597,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
             t_build += time.perf_counter() - t1
             out, largest = _screened(aug, mults, grid_problem, restart, options, verbose)
             t_solve += out.seconds
+            iterations += out.iterations
             status, gamma2, msg, restart = out.status, out.gamma2, out.message, out.restart
             n_var = grid_problem.n_var
         else:
@@ -592,7 +612,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
             n_var = sum(v.size for v in problem.variables())
         if gamma2 is None:
             return _finish(n_var, aug, _outcome(status), msg, t_build, t_solve, base,
-                           n_frequencies=len(omegas))
+                           n_frequencies=len(omegas), ipm_iterations=iterations)
         t1 = time.perf_counter()
         num_terms, problems = _numeric(mults, aug)
         verified_g, lam0 = None, None
@@ -603,7 +623,8 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
             break
         # refine where the inequality fails even at the largest back-off: where the multipliers
         # themselves, not gamma, are wrong between the grid points
-        new = _new_frequencies(fd.worst_frequencies(aug, Q, failing), omegas)
+        last = round_ == max_rounds - 1
+        new = np.zeros(0) if last else _new_frequencies(fd.worst_frequencies(aug, Q, failing), omegas)
         t_verify += time.perf_counter() - t1
         if verbose:
             print(f"frequency route: {len(omegas)} frequencies, normalised gamma "
@@ -612,12 +633,24 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         if new.size == 0:
             break
         omegas = np.concatenate([omegas, new])       # appended: the IPM's restart point keeps its order
+    widened = verified_g is None and not problems
+    if widened:  # the multipliers of the last round, with a larger gamma to absorb their failures
+        t1, narrow_failing = time.perf_counter(), failing
+        verified_g, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2, ladder=_WIDE_BACKOFF)
+        t_verify += time.perf_counter() - t1
     res = _finish(n_var, aug, "verified" if verified_g is not None else "unverified", "",
                   t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam0,
-                  multipliers={m.name: m.found() for m in mults}, n_frequencies=len(omegas))
+                  multipliers={m.name: m.found() for m in mults}, n_frequencies=len(omegas),
+                  ipm_iterations=iterations)
     res.solver_status, res.verify_time = status, t_verify
     if verified_g is not None:
         res.gamma, res.verified = math.sqrt(verified_g), True
+        res.backoff = (verified_g - gamma2) / (gamma2 + 1.0)
+        if widened:
+            res.message = (f"verified with gamma^2 raised {verified_g / gamma2 - 1:.2%} above the "
+                           f"grid optimum: at back-offs up to {BACKOFF_LIMIT:g} its multipliers' "
+                           f"inequality still failed between grid points near w = "
+                           f"{np.round(narrow_failing, 4).tolist()} when the refinement ended")
     else:
         res.message = "; ".join(problems) or (f"frequency-domain inequality fails near w = "
                                               f"{np.round(failing, 4).tolist()}")

@@ -493,19 +493,22 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
     restart, ap, ad = None, 0.0, 0.0
     norm_b = 1.0 + max(np.linalg.norm(b.base) for b in P.blocks)
     gaps, history = [], []
+    Ax = [b.base + b.apply(x) for b in P.blocks]        # B + A(x), then updated with each step
+
+    def dual_residual():
+        rd = P.c - sum(b.adjoint(Zi, n) for b, Zi in zip(P.blocks, Z)) - P.G.T @ z
+        return np.linalg.norm(rd) / (1.0 + np.linalg.norm(P.c))
+
     for it in range(1, max_iterations + 1):
-        Ax = [b.base + b.apply(x) for b in P.blocks]
         rp = [Si - Ai for Si, Ai in zip(S, Ax)]                      # S - B - A(x)
         rp_s = s - P.a0 - P.G @ x
-        rd = P.c - sum(b.adjoint(Zi, n) for b, Zi in zip(P.blocks, Z)) - P.G.T @ z
         mu = (sum(np.einsum("kij,kji->", Si, Zi).real for Si, Zi in zip(S, Z)) + s @ z) / P.nu
         obj = x[-1]
         gap = mu * P.nu / (1.0 + abs(obj))
         res_p = max([np.linalg.norm(r) for r in rp] + [np.abs(rp_s).max(initial=0.0)]) / norm_b
-        res_d = np.linalg.norm(rd) / (1.0 + np.linalg.norm(P.c))
         if verbose:
-            print(f"ipm {it:3d} gamma2 {obj:.10g} gap {gap:.2e} res_p {res_p:.2e} res_d {res_d:.2e} "
-                  f"steps {ap:.2f} {ad:.2f}")
+            print(f"ipm {it:3d} gamma2 {obj:.10g} gap {gap:.2e} res_p {res_p:.2e} "
+                  f"res_d {dual_residual():.2e} steps {ap:.2f} {ad:.2f}")
         history.append(res_p)
         if it > stall and res_p > 1e-6 and res_p > 0.9 * history[-1 - stall]:
             return _done(P, "infeasible", None, it, t_start,
@@ -518,7 +521,8 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
         # residual floor; the primal point, which is all that is verified, no longer moves then
         stagnant = len(gaps) > 3 and gap > 0.5 * gaps[-4] and gap < 1e2 * gap_tol
         if res_p < tol and (gap < gap_tol or stagnant):
-            return _done(P, "optimal", x, it, t_start, f"relative gap {gap:.1e}, dual residual {res_d:.1e}",
+            return _done(P, "optimal", x, it, t_start,
+                         f"relative gap {gap:.1e}, dual residual {dual_residual():.1e}",
                          restart, Iterate(x, S, Z, s, z))
         LiS = [_inverse_factor(Si) for Si in S]
         LiZ = [_inverse_factor(Zi) for Zi in Z]
@@ -529,43 +533,49 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
         if len(s):
             H += (P.G.T @ sp.diags(z / s) @ P.G).toarray()
         solve = _solve_spd(H)
+        # the Newton system A*(dZ) + G' dz = rd (rd = c - A*(Z) - G' z) with the HKM dual step
+        # dZ = sigma mu S^-1 - Z - S^-1 dS Z - C, dS = A(dx) - rp (C: the corrector's S^-1 dS_a dZ_a)
+        # gives H dx = A*(S^-1 rp Z + sigma mu S^-1 - C) + G'(...) - c, A*(Z) cancelling
+        SrZ = [Si @ r @ Zi for Si, Zi, r in zip(Sinv, Z, rp)]
+        rhs_p = sum(b.adjoint(M, n) for b, M in zip(P.blocks, SrZ)) + P.G.T @ (z * rp_s / s) - P.c
 
         def direction(sigma_mu, corr=None):
-            # dZ = sigma mu S^-1 - Z - S^-1 dS Z (- S^-1 dS_a dZ_a), dS = A(dx) - rp
-            R = [sigma_mu * Si - Zi + Si @ r @ Zi for Si, Zi, r in zip(Sinv, Z, rp)]
-            r_s = sigma_mu / s - z + z * rp_s / s
+            rhs = rhs_p
             if corr is not None:
-                R = [Ri - Si @ c1 @ c2 for Ri, Si, (c1, c2) in zip(R, Sinv, corr[0])]
-                r_s = r_s - corr[1] / s
-            rhs = sum(b.adjoint(Ri, n) for b, Ri in zip(P.blocks, R)) + P.G.T @ r_s - rd
+                R = [sigma_mu * Si - C for Si, C in zip(Sinv, corr[0])]
+                rhs = rhs + sum(b.adjoint(Ri, n) for b, Ri in zip(P.blocks, R)) \
+                    + P.G.T @ ((sigma_mu - corr[1]) / s)
             dx = solve(rhs)
-            dS = [b.apply(dx) - r for b, r in zip(P.blocks, rp)]
-            dZ = [_herm(sigma_mu * Si - Zi - Si @ d @ Zi - (0 if corr is None else Si @ c1 @ c2))
-                  for Si, Zi, d, (c1, c2) in zip(Sinv, Z, dS, corr[0] if corr else [(0, 0)] * len(S))]
+            Adx = [b.apply(dx) for b in P.blocks]
+            dS = [a - r for a, r in zip(Adx, rp)]
+            dZ = [_herm(sigma_mu * Si - Zi - Si @ d @ Zi - (0 if corr is None else C))
+                  for Si, Zi, d, C in zip(Sinv, Z, dS, corr[0] if corr else [0] * len(S))]
             ds = P.G @ dx - rp_s
             dz = (sigma_mu - z * ds - s * z - (0 if corr is None else corr[1])) / s
-            return dx, dS, dZ, ds, dz
+            return dx, Adx, dS, dZ, ds, dz
 
         def steps(dS, dZ, ds, dz):
             ap = min([_max_step(Li, d) for Li, d in zip(LiS, dS)] + [_ratio(s, ds)])
             ad = min([_max_step(Li, d) for Li, d in zip(LiZ, dZ)] + [_ratio(z, dz)])
             return min(1.0, 0.95 * ap), min(1.0, 0.95 * ad)
 
-        dx, dS, dZ, ds, dz = direction(0.0)
+        dx, _, dS, dZ, ds, dz = direction(0.0)
         ap, ad = steps(dS, dZ, ds, dz)
         mu_aff = (sum(np.einsum("kij,kji->", Si + ap * a, Zi + ad * b).real
                       for Si, a, Zi, b in zip(S, dS, Z, dZ)) + (s + ap * ds) @ (z + ad * dz)) / P.nu
         sigma = min(1.0, (mu_aff / mu) ** 3)
-        dx, dS, dZ, ds, dz = direction(sigma * mu, ([(a, b) for a, b in zip(dS, dZ)], ds * dz))
+        corr = ([Si @ a @ b for Si, a, b in zip(Sinv, dS, dZ)], ds * dz)
+        dx, Adx, dS, dZ, ds, dz = direction(sigma * mu, corr)
         ap, ad = steps(dS, dZ, ds, dz)
         S_new, ap = _positive_update(S, dS, ap)
         Z_new, ad = _positive_update(Z, dZ, ad)
         x, S, s = x + ap * dx, S_new, s + ap * ds
+        Ax = [A + ap * a for A, a in zip(Ax, Adx)]
         Z, z = Z_new, z + ad * dz
     status = "infeasible" if res_p > 1e-6 else "stalled"
     msg = (f"the primal residual {res_p:.2e} did not vanish in {max_iterations} iterations: the grid "
            f"LMIs appear infeasible" if status == "infeasible" else
-           f"relative gap {gap:.2e}, dual residual {res_d:.2e} after {max_iterations} iterations")
+           f"relative gap {gap:.2e}, dual residual {dual_residual():.2e} after {max_iterations} iterations")
     return _done(P, status, x if status == "stalled" else None, max_iterations, t_start, msg)
 
 
