@@ -2,12 +2,15 @@
 
 The search is CMA-ES from the ``cmaes`` package (the engine behind Optuna's ``CmaEsSampler``); the
 Optuna study is its record and its meeting point. Each generation is asked locally, simulated as
-ONE batch through ``evaluate`` and then stored, each trial complete in one transaction
-(``study.add_trial``: its value, its parameters in the user attribute ``x``, its ``generation``),
-so a killed worker can leave no trial RUNNING and nothing half-written. The CMA-ES state is not
-stored: it is a deterministic function of the study's trials (the first ``popsize`` trials by
-number of each generation are told, in that order), so every worker, and every resumed run,
-replays the same state from the storage, reading only the trials it has not seen yet.
+ONE batch through ``evaluate`` and stored as ONE complete trial in one transaction
+(``create_new_trial``): its value is the batch's best objective, its user attribute ``batch`` holds
+the ``generation``, the parameter vectors ``x`` and their objectives ``values``; so a killed
+worker can leave no trial RUNNING and nothing half-written, and a generation costs one write. The
+CMA-ES state is not stored: it is a deterministic function of the study's trials (for each
+generation, the first ``popsize`` simulations of its trials, by trial number and then in batch
+order, are told), so every worker, and every resumed run, replays the same state from the storage,
+reading only the trials it has not seen yet, and none after a write that no unread trial precedes.
+:func:`stored_evaluations` lists the stored simulations.
 Optuna 5 ignores ``restart_strategy``, so the IPOP restarts (Auger & Hansen 2005) are ours: when
 a generation has converged or the run has stalled, a new study-run starts at a random point with
 the population multiplied by ``inc_popsize``; the decision is replayed like the state, so workers
@@ -16,8 +19,8 @@ on one study restart together.
 Study-runs are named ``NAME`` (run 0) and ``NAME:ipopK`` (restart K) in one Optuna storage: in memory
 by default; ``sqlite:///file.db`` or ``journal:///path/file.log`` (a journal file) to persist and
 resume; an RDB URL (``postgresql://...``) shared by worker processes on several machines (see
-``python -m agents.workers``). The process that creates a study-run evaluates its start point
-(``generation`` -1) first; the others join it.
+``python -m agents.workers``). The process that creates a study-run stores its settings (the user
+attribute ``cmaes``) and evaluates its start point (``generation`` -1) first; the others join it.
 """
 
 from __future__ import annotations
@@ -27,24 +30,29 @@ import fcntl
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import optuna
 from optuna.storages.journal import JournalFileBackend
+from optuna.study import StudyDirection
 from optuna.trial import TrialState, create_trial
 
 from agents.base import Agent, CountingEvaluator, check_int
 from lftgym.errors import ConfigError
 
-__all__ = ["CmaEs", "latest_run", "open_storage", "run_name", "study_trials"]
+__all__ = ["CmaEs", "StoredEvaluation", "latest_run", "open_storage", "run_name",
+           "stored_evaluations", "study_trials"]
 
 _ATTR_WAIT_S = 30.0
 _RETRY_S = 60.0  # how long a worker waits for a database that went away
 _CREATE_TRIES = 3  # tries to open an RDB storage (the first may lose a race to create its tables)
 _START = -1  # the generation label of a study-run's start point
+_SETTINGS = "cmaes"  # study user attribute: the settings that define a run's CMA-ES state
+_BATCH = "batch"  # trial user attribute: the generation, parameters and objectives of a batch
 
 
 @contextlib.contextmanager
@@ -109,8 +117,8 @@ def open_storage(url):
     ``journal:///abs/path.log`` and ``journal:rel/path.log`` give a journal-file storage (Optuna's
     ``JournalStorage`` on its file backend, with a lock that a killed worker cannot leave held and
     a repair of a torn last line); ``sqlite:///...``, ``postgresql://...`` and other SQLAlchemy URLs
-    give an ``RDBStorage``, whose tables are created on first use. A storage object is returned
-    as it is.
+    give an ``RDBStorage`` (behind Optuna's trial cache), whose tables are created on first use.
+    A storage object is returned as it is (an ``RDBStorage`` behind the cache).
 
     Raises
     ------
@@ -121,7 +129,7 @@ def open_storage(url):
     if url is None:
         return optuna.storages.InMemoryStorage()
     if not isinstance(url, str):
-        return url  # already a storage object
+        return optuna.storages.get_storage(url)  # an RDBStorage gets Optuna's cache, as below
     if url.startswith("journal:"):
         path = url[len("journal:"):]
         path = path[2:] if path.startswith("///") else path
@@ -132,7 +140,9 @@ def open_storage(url):
             raise ConfigError(f"the folder of journal file {path} does not exist; create it first")
         return optuna.storages.JournalStorage(_JournalFile(path))
     if "://" in url:
-        return _open_rdb(url)
+        # Optuna's cache over an RDB storage (what optuna.create_study puts there too): a read
+        # fetches only the trials that are new, and a trial this process wrote is known to it
+        return optuna.storages.get_storage(_open_rdb(url))
     raise ConfigError(f"unknown storage URL {url!r}; use journal:///path.log, sqlite:///path.db or "
                       "an RDB URL such as postgresql://user@host/db")
 
@@ -176,25 +186,33 @@ def _retry(op: Callable[[], Any], wait_s: float = _RETRY_S) -> Any:
     fails the operations in flight with an ``OperationalError`` (Optuna wraps those of a commit in
     a ``StorageInternalError``); the connection pool replaces its dead connections
     (``pool_pre_ping``), so the worker waits and goes on instead of dying. A commit whose answer
-    was lost with its connection is written again: the one case where a trial can be stored twice.
+    was lost with its connection is written again: the one case where a batch can be stored twice.
     """
-    from sqlalchemy.exc import OperationalError, PendingRollbackError
-
     deadline = time.monotonic() + wait_s
     pause = 0.1
     while True:
         try:
             return op()
-        except (OperationalError, optuna.exceptions.StorageInternalError) as exc:
-            # the connection was lost, or its session still holds the transaction it broke
-            causes = [exc]
-            while len(causes) < 10 and (causes[-1].__cause__ or causes[-1].__context__):
-                causes.append(causes[-1].__cause__ or causes[-1].__context__)
-            lost = any(isinstance(c, (OperationalError, PendingRollbackError)) for c in causes)
-            if not lost or time.monotonic() + pause > deadline:
+        except Exception as exc:
+            if not _connection_lost(exc) or time.monotonic() + pause > deadline:
                 raise
             time.sleep(pause)
             pause = min(2 * pause, 2.0)
+
+
+def _connection_lost(exc: Exception) -> bool:
+    """Whether ``exc`` says that the database connection was lost (or its session still holds the
+    transaction that the loss broke)."""
+    if "sqlalchemy" not in sys.modules:  # no RDB storage in this process (and 0.2 s not to import)
+        return False
+    from sqlalchemy.exc import OperationalError, PendingRollbackError
+
+    if not isinstance(exc, (OperationalError, optuna.exceptions.StorageInternalError)):
+        return False
+    causes = [exc]
+    while len(causes) < 10 and (causes[-1].__cause__ or causes[-1].__context__):
+        causes.append(causes[-1].__cause__ or causes[-1].__context__)
+    return any(isinstance(c, (OperationalError, PendingRollbackError)) for c in causes)
 
 
 def run_name(study_name: str, k: int) -> str:
@@ -202,30 +220,62 @@ def run_name(study_name: str, k: int) -> str:
     return study_name if k == 0 else f"{study_name}:ipop{k}"
 
 
-def _has_study(storage, name: str) -> bool:
+def _study_id(storage, name: str) -> int | None:
+    """The id of study ``name`` in ``storage``, ``None`` if there is none."""
     try:
-        storage.get_study_id_from_name(name)
+        return storage.get_study_id_from_name(name)
     except KeyError:
-        return False
-    return True
+        return None
 
 
 def latest_run(storage, study_name: str) -> int:
     """Index of the newest study-run of ``study_name`` in ``storage``, -1 if there is none."""
     k = -1
-    while _has_study(storage, run_name(study_name, k + 1)):
+    while _study_id(storage, run_name(study_name, k + 1)) is not None:
         k += 1
     return k
 
 
+def _run_trials(storage, study_name: str, k: int) -> list:
+    """The complete trials of study-run ``k`` of ``study_name``, by trial number."""
+    study_id = storage.get_study_id_from_name(run_name(study_name, k))
+    return storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,))
+
+
 def study_trials(storage, study_name: str) -> list:
-    """All finished trials of every study-run of ``study_name``."""
-    trials = []
-    for k in range(latest_run(storage, study_name) + 1):
-        study = optuna.load_study(study_name=run_name(study_name, k), storage=storage,
-                                  sampler=optuna.samplers.RandomSampler())
-        trials += study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-    return trials
+    """All complete trials of every study-run of ``study_name`` (one per stored batch)."""
+    return [t for k in range(latest_run(storage, study_name) + 1)
+            for t in _run_trials(storage, study_name, k)]
+
+
+class StoredEvaluation(NamedTuple):
+    """One stored simulation: its study-run, trial, generation, parameters and objective."""
+
+    run: int
+    trial: int
+    generation: int
+    x: list[float]
+    value: float
+
+
+def stored_evaluations(storage, study_name: str) -> list[StoredEvaluation]:
+    """Every simulation stored in the study-runs of ``study_name``, in replay order (run, trial
+    number, position in the trial's batch)."""
+    return [StoredEvaluation(k, t.number, g, x, v)
+            for k in range(latest_run(storage, study_name) + 1)
+            for t in _run_trials(storage, study_name, k)
+            for g, xs, values in [_batch(t, run_name(study_name, k))]
+            for x, v in zip(xs, values)]
+
+
+def _batch(trial, study_name: str) -> tuple[int, list, list]:
+    """``(generation, parameter vectors, objectives)`` of a trial written by :class:`CmaEs`."""
+    batch = trial.user_attrs.get(_BATCH)
+    if not isinstance(batch, dict) or not {"generation", "x", "values"} <= batch.keys():
+        raise ConfigError(f"trial {trial.number} of study {study_name!r} holds no CMA-ES batch (it "
+                          "was not written by this version of agents.cmaes); use another study "
+                          "name")
+    return batch["generation"], batch["x"], batch["values"]
 
 
 def _sub_seed(seed: int | None, *keys: int) -> int | None:
@@ -245,34 +295,57 @@ class _Run:
 
     Parameters
     ----------
-    study : optuna.Study
-        The study-run.
+    storage : optuna.storages.BaseStorage
+        The storage (from :func:`open_storage`).
+    study_id, name : int, str
+        The study-run's id and name in ``storage``.
     k : int
         Restart index.
     optimizer : cmaes.CMA or cmaes.SepCMA
         The CMA-ES state at the run's start (mean ``(x0 + 1) / 2`` in the unit box).
+    x0 : list of float
+        The run's start point in [-1, 1].
     """
 
-    def __init__(self, study, k: int, optimizer) -> None:
-        self.study, self.k, self.optimizer = study, k, optimizer
+    def __init__(self, storage, study_id: int, name: str, k: int, optimizer, x0) -> None:
+        self.storage, self.study_id, self.name = storage, study_id, name
+        self.k, self.optimizer, self.x0 = k, optimizer, x0
         self.popsize = int(optimizer.population_size)
-        self.n_seen = 0  # trials of the study already filed
+        self.n_seen = 0  # trials of the study already filed (numbers 0 .. n_seen - 1)
         self.pending: dict[int, list[tuple[np.ndarray, float]]] = {}  # generation -> (x, value)
         self.best_history: list[float] = []  # best told objective after each told generation
         self.asks = 0  # generations asked by this process (a new sampling seed each time)
         self.converged = False
 
+    def _file(self, generation: int, xs, values) -> None:
+        """File the next trial's batch under its generation (unless that one was told already)."""
+        if generation >= self.optimizer.generation:
+            self.pending.setdefault(generation, []).extend(
+                (np.asarray(x, dtype=float), float(v)) for x, v in zip(xs, values))
+        self.n_seen += 1
+
     def read(self) -> None:
         """File the trials written since the last read under their generation."""
-        trials = self.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-        for t in sorted(trials[self.n_seen:], key=lambda t: t.number):
-            g = t.user_attrs.get("generation")
-            if g is None or "x" not in t.user_attrs:
-                raise ConfigError(f"trial {t.number} of study {self.study.study_name!r} was not "
-                                  "written by agents.cmaes; use another study name")
-            if g >= self.optimizer.generation:
-                self.pending.setdefault(g, []).append((np.asarray(t.user_attrs["x"]), t.value))
-        self.n_seen = len(trials)
+        trials = self.storage.get_all_trials(self.study_id, deepcopy=False,
+                                             states=(TrialState.COMPLETE,))
+        for t in trials[self.n_seen:]:
+            self._file(*_batch(t, self.name))
+
+    def write(self, params: np.ndarray, values: np.ndarray, generation: int) -> bool:
+        """Store a batch as one complete trial (one transaction); file it if no trial that this
+        process has not read precedes it. Returns whether it was filed (else :meth:`read`)."""
+        xs = [[float(p) for p in x] for x in params]
+        vs = [float(v) for v in values]
+        trial = create_trial(value=max(vs), user_attrs={
+            _BATCH: {"generation": int(generation), "x": xs, "values": vs}})
+        trial_id = _retry(lambda: self.storage.create_new_trial(self.study_id, trial))
+        # trial numbers are dense and follow commit order: a trial numbered n_seen has no unread
+        # predecessor (Optuna's RDB cache and the in-memory storage know the number of the trial
+        # they wrote; the journal reads its file's new lines)
+        if _retry(lambda: self.storage.get_trial_number_from_id(trial_id)) != self.n_seen:
+            return False
+        self._file(generation, xs, vs)
+        return True
 
 
 class CmaEs(Agent):
@@ -347,49 +420,46 @@ class CmaEs(Agent):
         if k == 0 and self.x0 is not None and len(self.x0) != dim:
             raise ConfigError(f"x0 has {len(self.x0)} entries, the env has {dim} parameters")
         try:
-            study = optuna.create_study(storage=storage, study_name=name, direction="maximize",
-                                        sampler=optuna.samplers.RandomSampler())
+            study_id = storage.create_new_study([StudyDirection.MAXIMIZE], name)
         except optuna.exceptions.DuplicatedStudyError:
-            study = optuna.load_study(study_name=name, storage=storage,
-                                      sampler=optuna.samplers.RandomSampler())
+            study_id = _retry(lambda: storage.get_study_id_from_name(name))
+            settings = self._wait_settings(storage, study_id, name)
             created = False
         else:
             if k == 0 and self.x0 is not None:
                 x0 = np.clip(self.x0, -1.0, 1.0)
             else:
                 x0 = np.zeros(dim) if k == 0 else rng.uniform(-1.0, 1.0, dim)
-            study.set_user_attr("param_dim", dim)
-            study.set_user_attr("popsize", self._popsize(dim, k))
-            study.set_user_attr("sigma0", self.sigma0 or 1.0 / 6.0)
-            study.set_user_attr("separable", self.separable)
-            study.set_user_attr("x0", [float(v) for v in x0])  # last: the others wait for it
+            settings = {"param_dim": dim, "popsize": self._popsize(dim, k),
+                        "sigma0": self.sigma0 or 1.0 / 6.0, "separable": self.separable,
+                        "x0": [float(v) for v in x0]}
+            _retry(lambda: storage.set_study_user_attr(study_id, _SETTINGS, settings))
             created = True
-        attrs = self._wait_attrs(study)
-        if attrs["param_dim"] != dim:
-            raise ConfigError(f"study {name!r} searches {attrs['param_dim']} parameters but the env "
-                              f"has {dim}; use another study name")
+        if settings["param_dim"] != dim:
+            raise ConfigError(f"study {name!r} searches {settings['param_dim']} parameters but the "
+                              f"env has {dim}; use another study name")
         # imported here: the cmaes package imports scipy.stats, about 1 s
         from cmaes import CMA, SepCMA
 
-        mean = (np.asarray(attrs["x0"], dtype=float) + 1.0) / 2.0
-        cls = SepCMA if attrs["separable"] and dim > 1 else CMA
-        optimizer = cls(mean=mean, sigma=attrs["sigma0"], bounds=np.tile([0.0, 1.0], (dim, 1)),
+        mean = (np.asarray(settings["x0"], dtype=float) + 1.0) / 2.0
+        cls = SepCMA if settings["separable"] and dim > 1 else CMA
+        optimizer = cls(mean=mean, sigma=settings["sigma0"], bounds=np.tile([0.0, 1.0], (dim, 1)),
                         seed=_ask_seed(seed, rng, k), n_max_resampling=10 * dim,
-                        population_size=attrs["popsize"])
-        return _Run(study, k, optimizer), created
+                        population_size=settings["popsize"])
+        return _Run(storage, study_id, name, k, optimizer, settings["x0"]), created
 
     @staticmethod
-    def _wait_attrs(study) -> dict:
-        """The run's attributes; another worker may still be writing them, so wait a little."""
+    def _wait_settings(storage, study_id: int, name: str) -> dict:
+        """The run's settings; the worker that created the run may still be writing them."""
         deadline = time.monotonic() + _ATTR_WAIT_S
         while True:
-            attrs = study.user_attrs
-            if "x0" in attrs:
-                return attrs
+            settings = _retry(lambda: storage.get_study_user_attrs(study_id)).get(_SETTINGS)
+            if settings is not None:
+                return settings
             if time.monotonic() > deadline:
-                raise ConfigError(f"study {study.study_name!r} has no CMA-ES attributes; it was not "
-                                  "created by agents.cmaes, use another study name")
-            time.sleep(0.05)
+                raise ConfigError(f"study {name!r} has no CMA-ES settings (it was not created by "
+                                  "this version of agents.cmaes); use another study name")
+            time.sleep(0.01)
 
     def _should_restart(self, run: _Run, params: np.ndarray, values: np.ndarray, dim: int) -> bool:
         best = run.best_history[-1]
@@ -401,15 +471,16 @@ class CmaEs(Agent):
         hist = run.best_history
         return len(hist) > patience and hist[-1] - hist[-1 - patience] <= self.tol_fun * scale
 
-    def _replay(self, run: _Run, dim: int) -> None:
-        """Read the run's new trials and tell every generation that is complete.
+    def _replay(self, run: _Run, dim: int, read: bool = True) -> None:
+        """Read the run's new trials (unless ``read`` is false) and tell every complete generation.
 
-        A generation is complete when the study holds ``popsize`` of its trials; the first
-        ``popsize`` by trial number are told (trial numbers follow commit order in every Optuna
-        storage, so every process tells the same ones). Sets ``run.converged`` when the run
-        should restart.
+        A generation is complete when the study's trials of that generation hold ``popsize``
+        simulations; the first ``popsize`` in trial-number order, then in batch order, are told
+        (trial numbers follow commit order in every Optuna storage, so every process tells the
+        same ones). Sets ``run.converged`` when the run should restart.
         """
-        _retry(run.read)
+        if read:
+            _retry(run.read)
         opt = run.optimizer
         while not run.converged and len(run.pending.get(opt.generation, ())) >= run.popsize:
             told = run.pending.pop(opt.generation)[: run.popsize]
@@ -419,39 +490,32 @@ class CmaEs(Agent):
             run.best_history.append(max([float(values.max()), *run.best_history[-1:]]))
             run.converged = self.restarts and self._should_restart(run, params, values, dim)
 
-    @staticmethod
-    def _write(run: _Run, params: np.ndarray, values: np.ndarray, generation: int) -> None:
-        """Store a batch of evaluated parameters as complete trials, each in one transaction."""
-        for x, v in zip(params, values):
-            trial = create_trial(value=float(v), user_attrs={"x": [float(p) for p in x],
-                                                             "generation": int(generation)})
-            _retry(lambda t=trial: run.study.add_trial(t))
-
     # -- search -----------------------------------------------------------------------------------
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         dim = evaluator.param_dim
         storage = open_storage(self.storage)
         rng = np.random.default_rng(seed)
-        resumed = len(study_trials(storage, self.study_name))
-        k = max(latest_run(storage, self.study_name), 0)
+        resumed = _retry(lambda: len(stored_evaluations(storage, self.study_name)))
+        k = max(_retry(lambda: latest_run(storage, self.study_name)), 0)
         runs_used: list[_Run] = []
         while evaluator.remaining > 0:
             run, created = self._open_run(storage, k, dim, rng, seed)
             runs_used.append(run)
+            filed = False
             if created:  # the creator evaluates the start point
-                x0 = np.asarray(run.study.user_attrs["x0"])[None, :]
-                self._write(run, x0, evaluator.evaluate(x0), _START)
-            self._replay(run, dim)
+                x0 = np.asarray([run.x0])
+                filed = run.write(x0, evaluator.evaluate(x0), _START)
+            self._replay(run, dim, read=not filed)
             while evaluator.remaining > 0 and not run.converged:
                 n = min(run.popsize, evaluator.remaining)
                 generation = run.optimizer.generation
                 run.optimizer.reseed_rng(_ask_seed(seed, rng, run.k, generation, run.asks))
                 run.asks += 1
                 params = 2.0 * np.array([run.optimizer.ask() for _ in range(n)]) - 1.0
-                self._write(run, params, evaluator.evaluate(params), generation)
-                self._replay(run, dim)
+                filed = run.write(params, evaluator.evaluate(params), generation)
+                self._replay(run, dim, read=not filed)
             k = run.k + 1
         evaluator.result.extras.update(
             study_name=self.study_name, runs=[r.k for r in runs_used],
-            popsizes=[r.popsize for r in runs_used], resumed_trials=resumed)
+            popsizes=[r.popsize for r in runs_used], resumed_simulations=resumed)

@@ -1,8 +1,9 @@
 """Run N local CMA-ES worker processes on one Optuna study (``lftgym workers``).
 
 Each worker is a separate process with its own env and seed (``seed + index``) that asks, simulates
-and stores whole generations on the shared study; Optuna's storage serialises their trials, so
-workers on other machines can join the same study through an RDB URL. Example::
+and stores whole generations on the shared study, one trial per generation; Optuna's storage
+serialises their trials, so workers on other machines can join the same study through an RDB URL.
+Example::
 
     lftgym workers --storage journal:///tmp/lti.log --study lti20 --workers 2 \\
         --env lti-20 --budget 200 --seed 0 --out runs/workers
@@ -11,8 +12,9 @@ The storage (its tables, for an RDB URL) is opened once here before any worker s
 workers never race to create it; the first worker to open the study creates it (Optuna makes that
 atomic) and the others join. Each worker writes ``worker-<i>.json`` (its
 :class:`~agents.base.FalsificationResult`) to ``--out``; the command prints each worker's
-simulations (or, for a worker that failed, one line with its cause), the trials in the study and
-the best value, and exits with 1 if a worker failed. Running it again continues the same study.
+simulations (or, for a worker that failed, one line with its cause), the trials in the study, the
+simulations they hold and the best value, and exits with 1 if a worker failed. Running it again
+continues the same study.
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ def _failure(index: int, exitcode: int | None, out: Path) -> str:
 def run_workers(args: argparse.Namespace) -> int:
     """Open the storage, run the workers, print their summary; 1 if a worker failed, else 0."""
     from agents.base import FalsificationResult
-    from agents.cmaes import open_storage, study_trials
+    from agents.cmaes import open_storage, stored_evaluations, study_trials
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,11 +114,12 @@ def run_workers(args: argparse.Namespace) -> int:
         else:
             failed += 1
             print(f"worker {i} failed: {_failure(i, p.exitcode, out)}")
-    trials = study_trials(storage, args.study)
-    best = max((t.value for t in trials), default=float("nan"))
+    n_trials = len(study_trials(storage, args.study))
+    stored = stored_evaluations(storage, args.study)
+    best = max((e.value for e in stored), default=float("nan"))
     done = f"{args.workers - failed} of {args.workers} workers" if failed else "these workers"
-    print(f"study {args.study}: {len(trials)} complete trials ({total} simulated by {done}), "
-          f"best {best:.6g}")
+    print(f"study {args.study}: {n_trials} trials holding {len(stored)} simulations ({total} "
+          f"simulated by {done}), best {best:.6g}")
     return 1 if failed else 0
 
 

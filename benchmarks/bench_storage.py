@@ -3,12 +3,13 @@
 For one budget (total simulations) on one problem it measures, each on a fresh storage:
 
 - ``1 process``: ``CmaEs(storage=...).run(env, budget)`` in this process, after a warm-up run, and
-  its overhead per trial: its wall time less the time spent simulating (the result's evaluation
-  times), over the budget;
+  its overhead: its wall time less the time spent simulating (the result's evaluation times), per
+  simulation and per stored trial (one per batch: a generation, a start point or a tail);
 - ``2 workers``: two spawned processes on one study, ``budget / 2`` each: ``search`` is the wall
-  time from a common start signal (both imported, env built) to the last worker's end;
+  time from a common start signal (both imported, env built, storage connection open: process
+  start-up) to the last worker's end, every study and trial read and write included;
   ``command`` is the wall time of the whole ``lftgym workers`` command (process starts,
-  imports and the summary included);
+  imports, connections and the summary included);
 
 and prints each time with its ratio to the single-process in-memory wall time (the target of
 issue 17: at most 2 for 2 workers on PostgreSQL). PostgreSQL is a throwaway server started here
@@ -39,12 +40,16 @@ KINDS = ("memory", "journal", "sqlite", "postgresql")
 
 def _search_worker(url: str, study: str, env: str, budget: int, seed: int, popsize, ready, go,
                    done) -> None:
-    """A worker process: import and build everything, wait for ``go``, time the search."""
+    """A worker process: import and build everything and open the storage, wait for ``go``, time
+    the search."""
+    import cmaes  # noqa: F401  (imported by the first study-run otherwise: process start-up)
+
     import agents
+    from agents.cmaes import open_storage
     from agents.problems import make_env
 
     e = make_env(env)
-    agent = agents.make("cmaes", storage=url, study_name=study, popsize=popsize)
+    agent = agents.make("cmaes", storage=open_storage(url), study_name=study, popsize=popsize)
     ready.put(seed)
     go.wait()
     agent.run(e, budget, seed=seed)
@@ -91,17 +96,20 @@ def two_worker_command(url: str, args, study: str, out: Path) -> float:
     return time.perf_counter() - start
 
 
-def one_process(url, args, env, study: str) -> tuple[float, float]:
+def one_process(url, args, env, study: str) -> tuple[float, float, float]:
     """Seconds of one in-process CMA-ES run of the whole budget on storage ``url``, and its
-    overhead per trial in milliseconds (wall time less simulation time, over the budget)."""
+    overhead (wall time less simulation time) in milliseconds per simulation and per stored trial
+    (one per batch)."""
     import agents
+    from agents.cmaes import open_storage, study_trials
 
-    agent = agents.make("cmaes", storage=url, study_name=study, popsize=args.popsize)
+    storage = open_storage(url)
+    agent = agents.make("cmaes", storage=storage, study_name=study, popsize=args.popsize)
     start = time.perf_counter()
     result = agent.run(env, args.budget, seed=0)
     wall = time.perf_counter() - start
-    simulating = sum(e.wall_time for e in result.evaluations)
-    return wall, 1e3 * (wall - simulating) / args.budget
+    overhead = 1e3 * (wall - sum(e.wall_time for e in result.evaluations))
+    return wall, overhead / args.budget, overhead / len(study_trials(storage, study))
 
 
 def fresh_starts(n: int, folder: Path) -> int:
@@ -144,12 +152,13 @@ def main(argv=None) -> int:
         if args.fresh_starts:
             failed = fresh_starts(args.fresh_starts, folder)
             print(f"fresh SQLite starts with 2 workers: {args.fresh_starts}, failed: {failed}")
-        memory, overhead = one_process(None, args, env, "m")
+        memory, per_sim, per_trial = one_process(None, args, env, "m")
         print(f"{args.env}, {args.budget} simulations; ratios to 1 process in memory "
-              f"({memory:.3f} s); overhead: ms per trial not spent simulating")
-        print(f"{'storage':<11} {'1 process':>10} {'ratio':>6} {'overhead':>8} "
+              f"({memory:.3f} s); overhead: ms not spent simulating, per simulation and per "
+              "stored trial (one per batch)")
+        print(f"{'storage':<11} {'1 process':>10} {'ratio':>6} {'ms/sim':>6} {'ms/trial':>8} "
               f"{'2 workers: search':>18} {'ratio':>6} {'command':>8} {'ratio':>6}")
-        print(f"{'memory':<11} {memory:>9.3f}s {1.0:>6.2f} {overhead:>8.2f}")
+        print(f"{'memory':<11} {memory:>9.3f}s {1.0:>6.2f} {per_sim:>6.2f} {per_trial:>8.2f}")
         for kind in args.kinds:
             if kind == "memory":
                 continue
@@ -159,11 +168,12 @@ def main(argv=None) -> int:
 
                 server = PostgresServer().start()
             url = _url(kind, folder, args.postgres, server)
-            one, overhead = one_process(url, args, env, "one")
+            one, per_sim, per_trial = one_process(url, args, env, "one")
             search = two_worker_search(url, args, "search")
             command = two_worker_command(url, args, "command", folder / f"out-{kind}")
-            print(f"{kind:<11} {one:>9.3f}s {one / memory:>6.2f} {overhead:>8.2f} {search:>17.3f}s "
-                  f"{search / memory:>6.2f} {command:>7.2f}s {command / memory:>6.1f}")
+            print(f"{kind:<11} {one:>9.3f}s {one / memory:>6.2f} {per_sim:>6.2f} {per_trial:>8.2f} "
+                  f"{search:>17.3f}s {search / memory:>6.2f} {command:>7.2f}s "
+                  f"{command / memory:>6.1f}")
             if kind == "postgresql":
                 verdict = "met" if search <= 2 * memory else "missed"
                 print(f"target: 2 workers on PostgreSQL within 2x of 1 process in memory: {verdict} "

@@ -7,7 +7,6 @@ import pytest
 from scipy.integrate import solve_ivp, quad_vec
 from scipy.linalg import expm
 
-import lftgym
 from lftgym import (LFT, Envelope, EnvelopeError, NonlinearSystem, PolyLPV, ShapeError, StateSpace,
                     jacobian, linearize, simulate, van_loan, zoh)
 from lftgym.systems import academic, duffing, pendulum

@@ -18,7 +18,7 @@ from test_agents_doubles import QuadraticEnv
 import agents
 from agents import workers
 from agents.base import FalsificationResult
-from agents.cmaes import latest_run, open_storage, run_name, study_trials
+from agents.cmaes import latest_run, open_storage, run_name, stored_evaluations, study_trials
 
 TESTS = Path(__file__).resolve().parent
 SLOW_S = 0.03  # seconds per evaluate() of the slow env: long enough to kill a worker mid-run
@@ -60,17 +60,22 @@ def _all_trials(url: str) -> list:
 
 
 def _assert_consistent(url: str, param_dim: int) -> list:
-    """The study holds only complete trials, each whole; returns them."""
+    """The study holds only complete trials, each a whole batch; returns its stored simulations."""
     trials = _all_trials(url)
     assert {t.state for t in trials} == {optuna.trial.TrialState.COMPLETE}
     for t in trials:
-        assert np.isfinite(t.value) and len(t.user_attrs["x"]) == param_dim
-        assert isinstance(t.user_attrs["generation"], int)
+        batch = t.user_attrs["batch"]
+        assert isinstance(batch["generation"], int) and batch["generation"] >= -1
+        assert 1 <= len(batch["x"]) == len(batch["values"]) <= 4  # at most one population
+        assert all(len(x) == param_dim for x in batch["x"])
+        assert np.all(np.isfinite(batch["values"])) and t.value == max(batch["values"])
     for k in range(latest_run(open_storage(url), "w") + 1):  # numbers 0..n-1 in each run
         numbers = sorted(t.number for t in optuna.load_study(
             study_name=run_name("w", k), storage=open_storage(url)).trials)
         assert numbers == list(range(len(numbers)))
-    return trials
+    stored = stored_evaluations(open_storage(url), "w")
+    assert len(stored) == sum(len(t.user_attrs["batch"]["x"]) for t in trials)
+    return stored
 
 
 def test_two_workers_on_postgresql(pg_url, tmp_path):
@@ -79,13 +84,18 @@ def test_two_workers_on_postgresql(pg_url, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     results = [FalsificationResult.load(tmp_path / f"worker-{i}.json") for i in range(2)]
     assert [r.n_simulations for r in results] == [14, 14]
-    # trials requested = trials stored, all complete, each trial number once in its study-run
-    trials = _assert_consistent(pg_url, QuadraticEnv().param_dim)
-    assert len(trials) == 28
-    np.testing.assert_allclose(sorted(t.value for t in trials),
+    # simulations requested = stored, all trials complete, each number once in its study-run
+    stored = _assert_consistent(pg_url, QuadraticEnv().param_dim)
+    assert len(stored) == 28
+    np.testing.assert_allclose(sorted(e.value for e in stored),
                                sorted(np.concatenate([r.objectives for r in results])))
-    assert max(t.value for t in trials) == max(r.best_objective for r in results)
-    assert "28 complete trials (28 simulated by these workers)" in proc.stdout
+    best = max(r.best_objective for r in results)
+    assert max(e.value for e in stored) == best
+    assert max(t.value for t in study_trials(open_storage(pg_url), "w")) == best
+    n_trials = len(study_trials(open_storage(pg_url), "w"))
+    assert 28 / 4 <= n_trials < 28  # whole generations of 4, start points and tails
+    assert f"{n_trials} trials holding 28 simulations (28 simulated by these workers)" in (
+        proc.stdout)
 
 
 def _children(pid: int) -> list[int]:
@@ -108,7 +118,7 @@ def test_sigkilled_worker_leaves_a_consistent_study_that_continues(kind, tmp_pat
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(), cwd=TESTS.parent)
     storage, deadline = open_storage(url), time.monotonic() + 120
-    while len(study_trials(storage, "w")) < budget:  # half-way through the budgets: kill one
+    while len(stored_evaluations(storage, "w")) < budget:  # half-way through the budgets: kill one
         assert proc.poll() is None and time.monotonic() < deadline, "workers ended too early"
         time.sleep(0.05)
     victims = _children(proc.pid)
@@ -123,24 +133,24 @@ def test_sigkilled_worker_leaves_a_consistent_study_that_continues(kind, tmp_pat
     assert kept.n_simulations == budget
     assert f"worker {survivor}: {budget} simulations" in stdout and stderr == ""
     # nothing RUNNING, nothing half-written; the survivor's simulations are all stored
-    trials = _assert_consistent(url, QuadraticEnv().param_dim)
-    before = len(trials)
+    stored = _assert_consistent(url, QuadraticEnv().param_dim)
+    before = len(stored)
     assert budget <= before < 2 * budget
-    stored = sorted(t.value for t in trials)
-    assert all(np.isclose(stored, v).any() for v in kept.objectives)
+    values = [e.value for e in stored]
+    assert all(np.isclose(values, v).any() for v in kept.objectives)
     # running a worker again (what each worker process runs) continues the same study
     again = agents.make("cmaes", storage=url, study_name="w", popsize=4).run(
         QuadraticEnv(), 16, seed=10)
-    assert again.extras["resumed_trials"] == before
+    assert again.extras["resumed_simulations"] == before
     after = _assert_consistent(url, QuadraticEnv().param_dim)
     assert len(after) == before + 16
+    np.testing.assert_allclose([e.value for e in after[-16:]], again.objectives)  # stored last
     assert again.extras["runs"][0] == latest_run(open_storage(url), "w") - len(
         again.extras["runs"]) + 1  # it went on from the newest run, not from run 0
     # no run was started over: run 0 has one start point, and no run has two
     runs = latest_run(open_storage(url), "w") + 1
-    starts = optuna.load_study(study_name="w", storage=open_storage(url)).get_trials()
-    assert [t.user_attrs["generation"] for t in starts].count(-1) == 1
-    assert sum(t.user_attrs["generation"] == -1 for t in after) <= runs
+    assert [e.generation for e in after if e.run == 0].count(-1) == 1
+    assert sum(e.generation == -1 for e in after) <= runs
 
 
 def test_torn_last_journal_line_is_cut_by_the_next_write(tmp_path):
@@ -152,13 +162,14 @@ def test_torn_last_journal_line_is_cut_by_the_next_write(tmp_path):
     agents.make("cmaes", storage=url, study_name="s", restarts=False).run(env, 10, seed=0)
     with open(path, "ab") as f:  # a writer killed half-way through its line
         f.write(b'{"op_code":6,"worker_id":"dead","study_id":0,"datetime_st')
-    assert len(study_trials(open_storage(url), "s")) == 10  # readable while it is the last line
+    assert len(stored_evaluations(open_storage(url), "s")) == 10  # readable while it is the last
     second = agents.make("cmaes", storage=url, study_name="s", restarts=False).run(env, 10, seed=1)
-    assert second.extras["resumed_trials"] == 10
+    assert second.extras["resumed_simulations"] == 10
     assert path.read_bytes().endswith(b"\n") and b'"dead"' not in path.read_bytes()
     plain = optuna.storages.JournalStorage(JournalFileBackend(str(path)))  # Optuna's own reader
-    trials = study_trials(plain, "s")
-    assert sorted(t.number for t in trials) == list(range(20))
+    # batches of 1 (the start point) and 9, then 9 and 1 (the popsize of 6 parameters is 9)
+    assert sorted(t.number for t in study_trials(plain, "s")) == list(range(4))
+    assert len(stored_evaluations(plain, "s")) == 20
 
 
 def test_journal_lock_of_a_killed_writer_is_not_waited_for(tmp_path):
@@ -174,7 +185,7 @@ def test_journal_lock_of_a_killed_writer_is_not_waited_for(tmp_path):
     start = time.monotonic()
     agents.make("cmaes", storage=f"journal:///{path}", study_name="s").run(QuadraticEnv(), 5, seed=0)
     assert time.monotonic() - start < 10  # Optuna's lock files would make it wait 30 s
-    assert len(study_trials(open_storage(f"journal:///{path}"), "s")) == 5
+    assert len(stored_evaluations(open_storage(f"journal:///{path}"), "s")) == 5
 
 
 @pytest.mark.parametrize("url, message", [
@@ -209,12 +220,12 @@ def test_worker_rides_out_a_postgresql_restart(postgres, pg_url):
         "cmaes", storage=pg_url, study_name="r", popsize=4).run(SlowQuadraticEnv(), 40, seed=0)))
     worker.start()
     deadline = time.monotonic() + 120
-    while len(study_trials(storage, "r")) < 8 and time.monotonic() < deadline:
+    while len(stored_evaluations(storage, "r")) < 8 and time.monotonic() < deadline:
         time.sleep(0.02)
     # down for longer than Optuna's own retries of a trial's creation last (5 tries, < 8 s)
     postgres.restart(down_s=10.0)
     worker.join(timeout=180)
     assert results and results[0].n_simulations == 40
-    trials = study_trials(open_storage(pg_url), "r")
-    assert len(trials) == 40
-    np.testing.assert_allclose(sorted(t.value for t in trials), sorted(results[0].objectives))
+    stored = stored_evaluations(open_storage(pg_url), "r")
+    assert len(stored) == 40
+    np.testing.assert_allclose([e.value for e in stored], results[0].objectives)
