@@ -235,8 +235,19 @@ def _finding_iv(res: dict) -> dict:
     bad = [m for m in both if gammas[m]["with"] < gammas[m]["without"] * (1 - RTOL)]
     if not bad:
         return {**out, "holds": True, "text": f"holds: gamma with Delta_E against without: {listing}{rest}"}
-    reason = ("adding Delta_E only enlarges the uncertainty set, so a smaller gamma with it is a solver "
-              f"accuracy problem at {_ms(bad)} (iqc.eps, iqc.grid)")
+    loose = [m for m in bad if any(_iqc(res, m, label).get("above_grid_optimum")
+                                   for label in ("error", "nominal"))]
+    tight = [m for m in bad if m not in loose]
+    parts = []
+    if loose:
+        optima = ", ".join(f"{_g(_iqc(res, m, 'error').get('gamma_grid'))} against "
+                           f"{_g(_iqc(res, m, 'nominal').get('gamma_grid'))} at m = {m}" for m in loose)
+        parts.append(f"at {_ms(loose)} a gamma was verified only above its grid optimum (Table III), so "
+                     f"the two bounds are not equally tight; their grid optima, with against without: {optima}")
+    if tight:
+        parts.append("adding Delta_E only enlarges the uncertainty set, so a smaller gamma with it is a "
+                     f"solver accuracy problem at {_ms(tight)} (iqc.eps, iqc.grid)")
+    reason = "; ".join(parts)
     return {**out, "holds": False, "reason": reason,
             "text": f"does not hold: gamma with Delta_E against without: {listing}; {reason}{rest}"}
 

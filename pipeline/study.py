@@ -558,7 +558,8 @@ class Study:
 def _iqc_summary(result) -> dict:
     from pipeline.iqc.analysis import BACKOFF_LIMIT
     return {"gamma": result.gamma, "verified": result.verified, "status": result.status,
-            "message": result.message, "lmi_dim": result.lmi_dim, "backoff": result.backoff,
+            "message": result.message, "lmi_dim": result.lmi_dim, "gamma_grid": result.gamma_solver,
+            "backoff": result.backoff,
             "above_grid_optimum": result.verified and result.backoff > BACKOFF_LIMIT}
 
 

@@ -186,3 +186,15 @@ def test_table_iii_names_the_gammas_verified_above_their_grid_optimum(tmp_path):
     assert "- 0-error: verified with gamma^2 raised 0.98% above the grid optimum" in text
     plain = write_report(results(), config, tmp_path / "plain", quick=True)["md"].read_text()
     assert "Gammas verified only above" not in plain
+
+
+def test_finding_iv_blames_a_loose_verification_not_the_solver():
+    res = results()
+    res["iqc"]["0-nominal"] |= {"above_grid_optimum": True, "gamma_grid": 88.5}
+    res["iqc"]["0-error"] |= {"gamma": 89.0, "gamma_grid": 88.9}
+    iv = findings(res)["iv_gamma_with_error_at_least_without"]
+    assert iv["holds"] is False
+    assert "verified only above its grid optimum" in iv["reason"] and "88.9 against 88.5 at m = 0" in iv["reason"]
+    assert "solver accuracy" not in iv["reason"]
+    res["iqc"]["0-nominal"]["above_grid_optimum"] = False
+    assert "solver accuracy problem at m = 0" in findings(res)["iv_gamma_with_error_at_least_without"]["reason"]
