@@ -100,10 +100,10 @@ def iteration_flops(problem) -> dict[str, float]:
 
     Counted as the dense products the iteration takes (a complex multiply-add is 8 operations,
     a Hermitian eigen-decomposition ``16/3 n^3``, a Cholesky factor ``n^3 / 3``): the Schur
-    complement's ``U`` and ``V`` and its products per pair of classes, the three ``A(x)`` and
-    three ``A*(R)`` (residual and two directions), the ``S^-1 R Z`` products of the predictor and
-    the corrector, the factors and inverses of ``S`` and ``Z`` (and the factors that accept their
-    update), the four step lengths and the
+    complement's ``U`` and ``V`` and its products per pair of classes, the two ``A(dx)`` and two
+    ``A*(R)`` (one each per direction), the eight ``n^3`` products of the directions
+    (``S^-1 rp Z``, the corrector's ``S^-1 dS dZ``, ``S^-1 dS Z`` twice), the factors and inverses
+    of ``S`` and ``Z`` (and the factors that accept their update), the four step lengths and the
     Cholesky factor of the Schur complement. Divided by the machine's rate it is a floor on the
     seconds of an iteration.
     """
@@ -118,8 +118,8 @@ def iteration_flops(problem) -> dict[str, float]:
             for cb in parts[:a + 1]:
                 rows = 2 * K * len(ca.placements) * len(cb.placements)
                 out["schur pairs"] += 2 * rows * (ca.size * cb.size) ** 2
-        out["apply adjoint"] += 6 * K * 8 * (nz * n * n + sum(t.nz ** 2 * n for t in b.terms))
-        out["directions"] += 12 * K * 8 * n ** 3
+        out["apply adjoint"] += 4 * K * 8 * (nz * n * n + sum(t.nz ** 2 * n for t in b.terms))
+        out["directions"] += 8 * K * 8 * n ** 3
         out["factors"] += 2 * K * 8 * (n ** 3 / 3 + n ** 3 / 3 + n ** 3 / 3) + K * 8 * n ** 3
         out["step lengths"] += 4 * K * (2 * 8 * n ** 3 + 16 / 3 * n ** 3)
     out["schur solve"] = problem.n_var ** 3 / 3
