@@ -1,16 +1,24 @@
 """CMA-ES falsification on Optuna studies, with IPOP restarts and persistent, shareable storage.
 
 The search is CMA-ES from the ``cmaes`` package (the engine behind Optuna's ``CmaEsSampler``); the
-Optuna study is its record and its meeting point. Each generation is asked locally, simulated as
-ONE batch through ``evaluate`` and stored as ONE complete trial in one transaction
-(``create_new_trial``): its value is the batch's best objective, its user attribute ``batch`` holds
-the ``generation``, the parameter vectors ``x`` and their objectives ``values``; so a killed
-worker can leave no trial RUNNING and nothing half-written, and a generation costs one write. The
-CMA-ES state is not stored: it is a deterministic function of the study's trials (for each
-generation, the first ``popsize`` simulations of its trials, by trial number and then in batch
-order, are told), so every worker, and every resumed run, replays the same state from the storage,
-reading only the trials it has not seen yet, and none after a write that no unread trial precedes.
-:func:`stored_evaluations` lists the stored simulations.
+Optuna study is its record and its meeting point. Each generation is asked locally and simulated as
+ONE batch through ``evaluate``; batches are stored as complete trials, one transaction each
+(``create_new_trial``): a trial's value is the best objective of its batches, its user attribute
+``batches`` lists them, each with its ``generation``, parameter vectors ``x`` and objectives
+``values``; so a killed worker can leave no trial RUNNING and nothing half-written. The CMA-ES state
+is not stored: it is a deterministic function of the study's trials (for each generation, the first
+``popsize`` simulations of its batches, by trial number, then batch order, then position, are
+told), so every resumed run replays the same state from the storage.
+
+Two ways to write. With ``write_interval_s=0`` (the default) each batch is its own trial, written
+before it is told: several workers may then share a study-run, each reading only the trials it has
+not seen yet, and none after a write that no unread trial precedes. With ``write_interval_s > 0``
+the process must be the study-run's only writer: it tells each batch at once and stores the batches
+that have waited that long in one trial (and the rest at a restart and at the end of the run), so a
+kill loses at most that much work; a trial of another writer in its study-run is a
+:class:`ConfigError`. ``lftgym workers`` gives each worker its own study, an *island* named
+``NAME.wI`` (:func:`island_name`, :func:`islands`). :func:`stored_evaluations` and
+:func:`study_trials` list what a study and its islands hold.
 Optuna 5 ignores ``restart_strategy``, so the IPOP restarts (Auger & Hansen 2005) are ours: when
 a generation has converged or the run has stalled, a new study-run starts at a random point with
 the population multiplied by ``inc_popsize``; the decision is replayed like the state, so workers
@@ -30,6 +38,7 @@ import fcntl
 import json
 import math
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -44,15 +53,15 @@ from optuna.trial import TrialState, create_trial
 from agents.base import Agent, CountingEvaluator, check_int
 from lftgym.errors import ConfigError
 
-__all__ = ["CmaEs", "StoredEvaluation", "latest_run", "open_storage", "run_name",
-           "stored_evaluations", "study_trials"]
+__all__ = ["CmaEs", "StoredEvaluation", "island_name", "islands", "latest_run", "open_storage",
+           "run_name", "stored_evaluations", "study_trials"]
 
 _ATTR_WAIT_S = 30.0
 _RETRY_S = 60.0  # how long a worker waits for a database that went away
 _CREATE_TRIES = 3  # tries to open an RDB storage (the first may lose a race to create its tables)
 _START = -1  # the generation label of a study-run's start point
 _SETTINGS = "cmaes"  # study user attribute: the settings that define a run's CMA-ES state
-_BATCH = "batch"  # trial user attribute: the generation, parameters and objectives of a batch
+_BATCHES = "batches"  # trial user attribute: its batches (generation, parameters, objectives)
 
 
 @contextlib.contextmanager
@@ -220,6 +229,21 @@ def run_name(study_name: str, k: int) -> str:
     return study_name if k == 0 else f"{study_name}:ipop{k}"
 
 
+def island_name(study_name: str, index: int) -> str:
+    """Name of island ``index`` of ``study_name`` (the study of worker ``index`` of
+    ``lftgym workers``)."""
+    return f"{study_name}.w{index}"
+
+
+def islands(storage, study_name: str) -> list[str]:
+    """The islands of ``study_name`` in ``storage`` (``study_name`` itself if a single process ran
+    it, then ``study_name.wI`` by index I), each a family of study-runs (see :func:`run_name`)."""
+    names = {s.study_name for s in storage.get_all_studies()}
+    pattern = re.compile(re.escape(study_name) + r"\.w(\d+)")
+    found = sorted((int(m[1]), n) for n in names if (m := pattern.fullmatch(n)))
+    return [study_name] * (study_name in names) + [n for _, n in found]
+
+
 def _study_id(storage, name: str) -> int | None:
     """The id of study ``name`` in ``storage``, ``None`` if there is none."""
     try:
@@ -229,7 +253,8 @@ def _study_id(storage, name: str) -> int | None:
 
 
 def latest_run(storage, study_name: str) -> int:
-    """Index of the newest study-run of ``study_name`` in ``storage``, -1 if there is none."""
+    """Index of the newest study-run named ``study_name`` (one island, see :func:`islands`) in
+    ``storage``, -1 if there is none."""
     k = -1
     while _study_id(storage, run_name(study_name, k + 1)) is not None:
         k += 1
@@ -243,14 +268,15 @@ def _run_trials(storage, study_name: str, k: int) -> list:
 
 
 def study_trials(storage, study_name: str) -> list:
-    """All complete trials of every study-run of ``study_name`` (one per stored batch)."""
-    return [t for k in range(latest_run(storage, study_name) + 1)
-            for t in _run_trials(storage, study_name, k)]
+    """All complete trials of every study-run of every island of ``study_name``."""
+    return [t for name in islands(storage, study_name) for k in range(latest_run(storage, name) + 1)
+            for t in _run_trials(storage, name, k)]
 
 
 class StoredEvaluation(NamedTuple):
-    """One stored simulation: its study-run, trial, generation, parameters and objective."""
+    """One stored simulation: its island, study-run, trial, generation, parameters and objective."""
 
+    island: str
     run: int
     trial: int
     generation: int
@@ -259,23 +285,28 @@ class StoredEvaluation(NamedTuple):
 
 
 def stored_evaluations(storage, study_name: str) -> list[StoredEvaluation]:
-    """Every simulation stored in the study-runs of ``study_name``, in replay order (run, trial
-    number, position in the trial's batch)."""
-    return [StoredEvaluation(k, t.number, g, x, v)
-            for k in range(latest_run(storage, study_name) + 1)
-            for t in _run_trials(storage, study_name, k)
-            for g, xs, values in [_batch(t, run_name(study_name, k))]
-            for x, v in zip(xs, values)]
+    """Every simulation stored in the islands of ``study_name``, in replay order within each
+    island (run, trial number, batch in the trial, position in the batch)."""
+    return [e for name in islands(storage, study_name)
+            for e in _stored(storage, name, latest_run(storage, name))]
 
 
-def _batch(trial, study_name: str) -> tuple[int, list, list]:
-    """``(generation, parameter vectors, objectives)`` of a trial written by :class:`CmaEs`."""
-    batch = trial.user_attrs.get(_BATCH)
-    if not isinstance(batch, dict) or not {"generation", "x", "values"} <= batch.keys():
-        raise ConfigError(f"trial {trial.number} of study {study_name!r} holds no CMA-ES batch (it "
-                          "was not written by this version of agents.cmaes); use another study "
+def _stored(storage, name: str, latest: int) -> list[StoredEvaluation]:
+    """Every simulation stored in study-runs 0 to ``latest`` of island ``name``, in replay order."""
+    return [StoredEvaluation(name, k, t.number, b["generation"], x, v)
+            for k in range(latest + 1) for t in _run_trials(storage, name, k)
+            for b in _batches(t, run_name(name, k)) for x, v in zip(b["x"], b["values"])]
+
+
+def _batches(trial, study_name: str) -> list[dict]:
+    """The batches (``generation``, ``x``, ``values``) of a trial written by :class:`CmaEs`."""
+    batches = trial.user_attrs.get(_BATCHES)
+    if not isinstance(batches, list) or not all(
+            isinstance(b, dict) and {"generation", "x", "values"} <= b.keys() for b in batches):
+        raise ConfigError(f"trial {trial.number} of study {study_name!r} holds no CMA-ES batches "
+                          "(it was not written by this version of agents.cmaes); use another study "
                           "name")
-    return batch["generation"], batch["x"], batch["values"]
+    return batches
 
 
 def _sub_seed(seed: int | None, *keys: int) -> int | None:
@@ -305,47 +336,86 @@ class _Run:
         The CMA-ES state at the run's start (mean ``(x0 + 1) / 2`` in the unit box).
     x0 : list of float
         The run's start point in [-1, 1].
+    write_interval_s : float
+        0: store each batch as its own trial before filing it; > 0: file each batch at once and
+        store the batches that have waited this long in one trial (a single writer).
     """
 
-    def __init__(self, storage, study_id: int, name: str, k: int, optimizer, x0) -> None:
+    def __init__(self, storage, study_id: int, name: str, k: int, optimizer, x0,
+                 write_interval_s: float) -> None:
         self.storage, self.study_id, self.name = storage, study_id, name
         self.k, self.optimizer, self.x0 = k, optimizer, x0
+        self.write_interval_s = write_interval_s
         self.popsize = int(optimizer.population_size)
         self.n_seen = 0  # trials of the study already filed (numbers 0 .. n_seen - 1)
         self.pending: dict[int, list[tuple[np.ndarray, float]]] = {}  # generation -> (x, value)
+        self.unsaved: list[dict] = []  # batches not stored yet (already filed if buffered)
+        self.unsaved_since = 0.0  # time.monotonic() when the oldest unsaved batch came
         self.best_history: list[float] = []  # best told objective after each told generation
         self.asks = 0  # generations asked by this process (a new sampling seed each time)
         self.converged = False
 
-    def _file(self, generation: int, xs, values) -> None:
-        """File the next trial's batch under its generation (unless that one was told already)."""
-        if generation >= self.optimizer.generation:
-            self.pending.setdefault(generation, []).extend(
-                (np.asarray(x, dtype=float), float(v)) for x, v in zip(xs, values))
-        self.n_seen += 1
+    def _file(self, batch: dict) -> None:
+        """File a batch under its generation (unless that one was told already)."""
+        if batch["generation"] >= self.optimizer.generation:
+            self.pending.setdefault(batch["generation"], []).extend(
+                (np.asarray(x, dtype=float), float(v)) for x, v in zip(batch["x"], batch["values"]))
 
     def read(self) -> None:
-        """File the trials written since the last read under their generation."""
+        """File the batches of the trials written since the last read."""
         trials = self.storage.get_all_trials(self.study_id, deepcopy=False,
                                              states=(TrialState.COMPLETE,))
         for t in trials[self.n_seen:]:
-            self._file(*_batch(t, self.name))
+            for batch in _batches(t, self.name):
+                self._file(batch)
+            self.n_seen += 1
 
-    def write(self, params: np.ndarray, values: np.ndarray, generation: int) -> bool:
-        """Store a batch as one complete trial (one transaction); file it if no trial that this
-        process has not read precedes it. Returns whether it was filed (else :meth:`read`)."""
-        xs = [[float(p) for p in x] for x in params]
-        vs = [float(v) for v in values]
-        trial = create_trial(value=max(vs), user_attrs={
-            _BATCH: {"generation": int(generation), "x": xs, "values": vs}})
+    def add(self, params: np.ndarray, values: np.ndarray, generation: int) -> None:
+        """Queue a simulated batch for :meth:`write` (and file it at once if buffered)."""
+        batch = {"generation": int(generation), "x": [[float(p) for p in x] for x in params],
+                 "values": [float(v) for v in values]}
+        if self.write_interval_s > 0:
+            self._file(batch)
+        if not self.unsaved:
+            self.unsaved_since = time.monotonic()
+        self.unsaved.append(batch)
+
+    def write(self, force: bool = False) -> bool:
+        """Store the unsaved batches as one complete trial (one transaction) if they have waited
+        ``write_interval_s`` (or ``force``). Returns whether every stored trial is filed (else
+        :meth:`read`, which only an unbuffered writer needs).
+
+        Raises
+        ------
+        ConfigError
+            For a buffered writer whose trial is not the next one of the study-run: another
+            process writes to it too.
+        """
+        if not self.unsaved or (not force and time.monotonic() - self.unsaved_since
+                                < self.write_interval_s):
+            return True
+        batches, self.unsaved = self.unsaved, []
+        trial = create_trial(value=max(v for b in batches for v in b["values"]),
+                             user_attrs={_BATCHES: batches})
         trial_id = _retry(lambda: self.storage.create_new_trial(self.study_id, trial))
         # trial numbers are dense and follow commit order: a trial numbered n_seen has no unread
         # predecessor (Optuna's RDB cache and the in-memory storage know the number of the trial
         # they wrote; the journal reads its file's new lines)
-        if _retry(lambda: self.storage.get_trial_number_from_id(trial_id)) != self.n_seen:
-            return False
-        self._file(generation, xs, vs)
-        return True
+        number = _retry(lambda: self.storage.get_trial_number_from_id(trial_id))
+        if number == self.n_seen:
+            self.n_seen += 1
+            if self.write_interval_s == 0:
+                for batch in batches:
+                    self._file(batch)
+            return True
+        if self.write_interval_s > 0:
+            raise ConfigError(
+                f"study {self.name!r} has {number - self.n_seen} trial(s) that this process did "
+                "not write: two writers share it, but a buffered writer (write_interval_s > 0; "
+                "lftgym workers: --write-interval) must be its only one; give each process its "
+                "own study (lftgym workers: its own --first-worker range on each machine), or "
+                "store each batch at once (write_interval_s=0) to share one")
+        return False
 
 
 class CmaEs(Agent):
@@ -376,6 +446,10 @@ class CmaEs(Agent):
         Base name of the study-runs.
     separable : bool
         Use separable CMA (diagonal covariance), cheaper in high dimension.
+    write_interval_s : float
+        0 (default): store each batch as its own trial, so several processes may share the study.
+        > 0: this process must be the study's only writer; it stores the batches that have
+        waited ``write_interval_s`` seconds in one trial, the rest at a restart and at the end.
 
     Notes
     -----
@@ -389,7 +463,8 @@ class CmaEs(Agent):
     def __init__(self, *, popsize: int | None = None, sigma0: float | None = None, x0=None,
                  restarts: bool = True, inc_popsize: int = 2, tol_fun: float = 1e-10,
                  tol_x: float = 1e-8, patience: int | None = None, storage: str | None = None,
-                 study_name: str = "cmaes", separable: bool = False) -> None:
+                 study_name: str = "cmaes", separable: bool = False,
+                 write_interval_s: float = 0.0) -> None:
         if popsize is not None:
             check_int(popsize, "popsize", 2)
         if sigma0 is not None and not sigma0 > 0:
@@ -405,6 +480,9 @@ class CmaEs(Agent):
         self.storage = storage
         self.study_name = study_name
         self.separable = bool(separable)
+        if not write_interval_s >= 0:
+            raise ConfigError(f"write_interval_s must be >= 0, got {write_interval_s!r}")
+        self.write_interval_s = float(write_interval_s)
 
     # -- study-runs -------------------------------------------------------------------------------
     def _popsize(self, dim: int, k: int) -> int:
@@ -446,7 +524,8 @@ class CmaEs(Agent):
         optimizer = cls(mean=mean, sigma=settings["sigma0"], bounds=np.tile([0.0, 1.0], (dim, 1)),
                         seed=_ask_seed(seed, rng, k), n_max_resampling=10 * dim,
                         population_size=settings["popsize"])
-        return _Run(storage, study_id, name, k, optimizer, settings["x0"]), created
+        return _Run(storage, study_id, name, k, optimizer, settings["x0"],
+                    self.write_interval_s), created
 
     @staticmethod
     def _wait_settings(storage, study_id: int, name: str) -> dict:
@@ -474,10 +553,11 @@ class CmaEs(Agent):
     def _replay(self, run: _Run, dim: int, read: bool = True) -> None:
         """Read the run's new trials (unless ``read`` is false) and tell every complete generation.
 
-        A generation is complete when the study's trials of that generation hold ``popsize``
-        simulations; the first ``popsize`` in trial-number order, then in batch order, are told
+        A generation is complete when the study's batches of that generation hold ``popsize``
+        simulations; the first ``popsize`` by trial number, then batch, then position are told
         (trial numbers follow commit order in every Optuna storage, so every process tells the
-        same ones). Sets ``run.converged`` when the run should restart.
+        same ones; a buffered writer files its batches in that order before storing them). Sets
+        ``run.converged`` when the run should restart.
         """
         if read:
             _retry(run.read)
@@ -491,30 +571,39 @@ class CmaEs(Agent):
             run.converged = self.restarts and self._should_restart(run, params, values, dim)
 
     # -- search -----------------------------------------------------------------------------------
+    def _store(self, run: _Run, params: np.ndarray, values: np.ndarray, generation: int,
+               dim: int) -> None:
+        """Queue a simulated batch, write what is due, tell every complete generation."""
+        run.add(params, values, generation)
+        self._replay(run, dim, read=not run.write())
+
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         dim = evaluator.param_dim
         storage = open_storage(self.storage)
+        k = _retry(lambda: latest_run(storage, self.study_name))
+        resumed = _retry(lambda: len(_stored(storage, self.study_name, k)))  # none to read if new
+        k = max(k, 0)
+        if resumed and seed is not None:  # new restart points and samples, not the first run's again
+            seed = _sub_seed(seed, resumed)
         rng = np.random.default_rng(seed)
-        resumed = _retry(lambda: len(stored_evaluations(storage, self.study_name)))
-        k = max(_retry(lambda: latest_run(storage, self.study_name)), 0)
         runs_used: list[_Run] = []
         while evaluator.remaining > 0:
             run, created = self._open_run(storage, k, dim, rng, seed)
             runs_used.append(run)
-            filed = False
             if created:  # the creator evaluates the start point
                 x0 = np.asarray([run.x0])
-                filed = run.write(x0, evaluator.evaluate(x0), _START)
-            self._replay(run, dim, read=not filed)
+                self._store(run, x0, evaluator.evaluate(x0), _START, dim)
+            else:
+                self._replay(run, dim)
             while evaluator.remaining > 0 and not run.converged:
                 n = min(run.popsize, evaluator.remaining)
                 generation = run.optimizer.generation
                 run.optimizer.reseed_rng(_ask_seed(seed, rng, run.k, generation, run.asks))
                 run.asks += 1
                 params = 2.0 * np.array([run.optimizer.ask() for _ in range(n)]) - 1.0
-                filed = run.write(params, evaluator.evaluate(params), generation)
-                self._replay(run, dim, read=not filed)
+                self._store(run, params, evaluator.evaluate(params), generation, dim)
+            run.write(force=True)  # a restart or the end of the budget: nothing stays unsaved
             k = run.k + 1
         evaluator.result.extras.update(
             study_name=self.study_name, runs=[r.k for r in runs_used],

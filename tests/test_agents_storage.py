@@ -14,8 +14,8 @@ from test_agents_doubles import QuadraticEnv
 
 import agents
 from agents.base import FalsificationResult
-from agents.cmaes import (latest_run, open_storage, run_name, stored_evaluations,
-                          study_trials)
+from agents.cmaes import (island_name, islands, latest_run, open_storage, run_name,
+                          stored_evaluations, study_trials)
 from lftgym.errors import ConfigError
 
 TESTS = Path(__file__).resolve().parent
@@ -34,7 +34,8 @@ def test_stopped_study_resumes_from_journal(tmp_path):
     # tail of 1 (generation 3 is told its first 6 simulations: the tail of the first part, then 5)
     trials = sorted(study_trials(open_storage(url), "s"), key=lambda t: t.number)
     assert [t.number for t in trials] == list(range(10))
-    batches = [t.user_attrs["batch"] for t in trials]
+    assert all(len(t.user_attrs["batches"]) == 1 for t in trials)  # write_interval_s=0
+    batches = [t.user_attrs["batches"][0] for t in trials]
     assert [len(b["x"]) for b in batches] == [1, 6, 6, 6, 1, 6, 6, 6, 6, 1]
     assert [b["generation"] for b in batches] == [-1, 0, 1, 2, 3, 3, 4, 5, 6, 7]
     assert [t.value for t in trials] == [max(b["values"]) for b in batches]
@@ -70,11 +71,23 @@ def test_ipop_restarts_double_the_population(tmp_path):
         study = optuna.load_study(study_name=run_name("ipop", k), storage=storage)
         first = study.trials[0]
         if first.state == optuna.trial.TrialState.COMPLETE:  # (the last run may be unstarted)
-            assert first.user_attrs["batch"]["x"] == [study.user_attrs["cmaes"]["x0"]]
-            assert first.user_attrs["batch"]["generation"] == -1
+            [batch] = first.user_attrs["batches"]
+            assert batch["x"] == [study.user_attrs["cmaes"]["x0"]] and batch["generation"] == -1
             assert study.user_attrs["cmaes"]["popsize"] == 4 * 2**k
             checked += 1
     assert checked >= 2
+
+
+def test_resumed_run_draws_new_restart_points():
+    # with the same seed, a resumed process must not restart where the first part did
+    storage = optuna.storages.InMemoryStorage()
+    env = QuadraticEnv()
+    parts = [agents.make("cmaes", storage=storage, study_name="r", popsize=4, tol_x=0.35).run(
+        env, budget, seed=1) for budget in (60, 60)]
+    assert parts[1].extras["runs"][-1] > parts[0].extras["runs"][-1] >= 1  # restarts in both parts
+    starts = [tuple(storage.get_study_user_attrs(storage.get_study_id_from_name(run_name("r", k)))
+                    ["cmaes"]["x0"]) for k in range(1, parts[1].extras["runs"][-1] + 1)]
+    assert len(set(starts)) == len(starts) >= 2
 
 
 def test_replay_tells_the_first_popsize_simulations_of_a_generation():
@@ -85,17 +98,20 @@ def test_replay_tells_the_first_popsize_simulations_of_a_generation():
     agent = agents.make("cmaes", storage=storage, study_name="r", popsize=4, restarts=False)
     agent.run(QuadraticEnv(), 1, seed=0)  # creates the run and stores its start point
     study_id = storage.get_study_id_from_name("r")
-    # generation 0 as three workers could leave it: a tail of 2, a full batch, a surplus batch
+    # generation 0 as workers could leave it: a tail of 2 and a full batch in one trial (a
+    # buffered writer), then a surplus batch
     rng = np.random.default_rng(5)
     batches = [rng.uniform(-1.0, 1.0, (n, dim)) for n in (2, 4, 4)]
-    for xs in batches:
-        values = -np.sum(xs**2, axis=1)
-        storage.create_new_trial(study_id, create_trial(value=values.max(), user_attrs={"batch": {
-            "generation": 0, "x": xs.tolist(), "values": values.tolist()}}))
+    for trial in ([batches[0], batches[1]], [batches[2]]):
+        stored = [{"generation": 0, "x": xs.tolist(), "values": (-np.sum(xs**2, axis=1)).tolist()}
+                  for xs in trial]
+        storage.create_new_trial(study_id, create_trial(
+            value=max(v for b in stored for v in b["values"]), user_attrs={"batches": stored}))
     run, created = agent._open_run(storage, 0, dim, np.random.default_rng(0), 0)
     agent._replay(run, dim)
     assert not created and run.optimizer.generation == 1 and not run.pending
     # told: the tail, then the first 2 of the full batch (in the unit box, objective negated)
+    assert run.n_seen == 3
     settings = storage.get_study_user_attrs(study_id)["cmaes"]
     ref = CMA(mean=(np.asarray(settings["x0"]) + 1.0) / 2.0, sigma=settings["sigma0"],
               bounds=np.tile([0.0, 1.0], (dim, 1)), population_size=4)
@@ -126,6 +142,85 @@ def test_a_lone_worker_reads_the_study_only_to_join_it():
     assert len(stored_evaluations(storage, "c")) == 61
 
 
+def test_buffered_run_stores_what_it_evaluated_and_replays_like_one_trial_per_batch():
+    env, runs = QuadraticEnv(), {}
+    for interval in (0.0, 1e9):  # 1e9: a trial at each restart and at the end of each part
+        storage = optuna.storages.InMemoryStorage()
+        agent = agents.make("cmaes", storage=storage, study_name="b", popsize=4, tol_x=0.35,
+                            write_interval_s=interval)
+        # the budgets end mid-generation; the second part resumes from the stored trials
+        parts = [agent.run(env, 61, seed=1), agent.run(env, 39, seed=2)]
+        stored = stored_evaluations(storage, "b")
+        assert len(stored) == 100
+        np.testing.assert_array_equal([e.value for e in stored],
+                                      np.concatenate([r.objectives for r in parts]))
+        np.testing.assert_array_equal([e.x for e in stored],
+                                      [e.params for r in parts for e in r.evaluations])
+        trials = study_trials(storage, "b")
+        assert all(t.value == max(v for b in t.user_attrs["batches"] for v in b["values"])
+                   for t in trials)
+        runs[interval] = parts, trials
+    (plain, plain_trials), (buffered, buffered_trials) = runs[0.0], runs[1e9]
+    assert len(buffered[0].extras["runs"]) >= 2  # restarts happened in the first part
+    # one trial per study-run that each part wrote to, against one per batch
+    assert len(buffered_trials) == sum(len(r.extras["runs"]) for r in buffered)
+    assert len(plain_trials) > 3 * len(buffered_trials)
+    # the same search: the buffered writer told its batches as the replay tells them
+    for a, b in zip(plain, buffered):
+        np.testing.assert_array_equal(a.objectives, b.objectives)
+        assert a.extras["runs"] == b.extras["runs"]
+    assert buffered[1].extras["resumed_simulations"] == 61
+
+
+class _IntruderEnv(QuadraticEnv):
+    """The quadratic env; its third simulated batch lets another process store a batch in the
+    study ``b`` first."""
+
+    def __init__(self, storage) -> None:
+        super().__init__()
+        self.storage, self.calls = storage, 0
+
+    def evaluate(self, params, *, seed=None, return_info=False):
+        self.calls += 1
+        if self.calls == 3:
+            agents.make("cmaes", storage=self.storage, study_name="b", popsize=4).run(
+                QuadraticEnv(), 4, seed=9)
+        return super().evaluate(params, seed=seed, return_info=return_info)
+
+
+def test_buffered_writer_that_shares_its_study_is_refused():
+    storage = optuna.storages.InMemoryStorage()
+    agent = agents.make("cmaes", storage=storage, study_name="b", popsize=4,
+                        write_interval_s=1e-9)  # buffered, but writes every batch
+    with pytest.raises(ConfigError, match=r"study 'b' has 1 trial\(s\) that this process did not "
+                                          r"write: two writers share it, but a buffered writer"):
+        agent.run(_IntruderEnv(storage), 40, seed=0)
+    # what both wrote is stored, whole: 2 batches of the buffered writer, the intruder's, then
+    # the batch of the buffered writer that found it
+    trials = study_trials(storage, "b")
+    assert [len(t.user_attrs["batches"][0]["x"]) for t in trials] == [1, 4, 4, 4]
+    with pytest.raises(ConfigError, match="write_interval_s must be >= 0"):
+        agents.make("cmaes", write_interval_s=-1.0)
+
+
+def test_islands_are_listed_and_summed():
+    storage, env = optuna.storages.InMemoryStorage(), QuadraticEnv()
+    results = {name: agents.make("cmaes", storage=storage, study_name=name, popsize=4,
+                                 tol_x=0.35, write_interval_s=1.0).run(env, n, seed=n)
+               for name, n in [(island_name("i", 10), 30), ("i", 5), (island_name("i", 2), 50),
+                               ("i.wx", 3), ("i.w2.w0", 3), ("j", 3)]}
+    assert islands(storage, "i") == ["i", "i.w2", "i.w10"]  # by index, not by name
+    assert latest_run(storage, "i.w2") >= 1  # an island's restarts are its own study-runs
+    stored = stored_evaluations(storage, "i")
+    assert [e.island for e in stored] == ["i"] * 5 + ["i.w2"] * 50 + ["i.w10"] * 30
+    for name in islands(storage, "i"):
+        np.testing.assert_array_equal([e.value for e in stored if e.island == name],
+                                      results[name].objectives)
+    trials = study_trials(storage, "i")
+    assert sum(len(b["x"]) for t in trials for b in t.user_attrs["batches"]) == 85
+    assert islands(storage, "none") == [] and stored_evaluations(storage, "none") == []
+
+
 def test_study_of_another_dimension_is_refused(tmp_path):
     url = f"journal:///{tmp_path}/s.log"
     agents.make("cmaes", storage=url, study_name="d").run(QuadraticEnv(), 3, seed=0)
@@ -138,20 +233,34 @@ def test_study_of_another_dimension_is_refused(tmp_path):
 def test_two_worker_processes_lose_no_trial(tmp_path):
     url = f"journal:///{tmp_path}/workers.log"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent)]))
-    cmd = [sys.executable, "-m", "agents.workers", "--storage", url, "--study", "w", "--workers", "2",
-           "--env", "test_agents_doubles:make_quadratic", "--budget", "14", "--popsize", "4",
-           "--out", str(tmp_path / "out")]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=180,
-                          cwd=TESTS.parent)
+
+    def command(*extra):
+        return subprocess.run(
+            [sys.executable, "-m", "agents.workers", "--storage", url, "--study", "w",
+             "--env", "test_agents_doubles:make_quadratic", "--budget", "14", "--popsize", "4",
+             "--out", str(tmp_path / "out"), *extra],
+            capture_output=True, text=True, env=env, timeout=180, cwd=TESTS.parent)
+
+    proc = command("--workers", "2")
     assert proc.returncode == 0, proc.stderr
-    results = [FalsificationResult.load(tmp_path / "out" / f"worker-{i}.json") for i in range(2)]
-    assert [r.n_simulations for r in results] == [14, 14]
-    assert [r.seed for r in results] == [0, 1]
+    # a second machine: its workers take the next indices, islands 2 and 3
+    second = command("--workers", "2", "--first-worker", "2", "--write-interval", "0")
+    assert second.returncode == 0, second.stderr
+    results = [FalsificationResult.load(tmp_path / "out" / f"worker-{i}.json") for i in range(4)]
+    assert [r.n_simulations for r in results] == [14] * 4
+    assert [r.seed for r in results] == [0, 1, 2, 3]
+    assert [r.settings["write_interval_s"] for r in results] == [1.0, 1.0, 0.0, 0.0]
     storage = open_storage(url)
+    assert islands(storage, "w") == [island_name("w", i) for i in range(4)]
     stored, trials = stored_evaluations(storage, "w"), study_trials(storage, "w")
-    assert len(stored) == 28 and len({(e.run, e.trial) for e in stored}) == len(trials)
-    # every simulation of every worker is stored with the same objective
-    simulated = sorted(np.concatenate([r.objectives for r in results]))
-    np.testing.assert_allclose(sorted(e.value for e in stored), simulated)
-    assert f"{len(trials)} trials holding 28 simulations (28 simulated by these workers)" in (
-        proc.stdout)
+    assert len(stored) == 56 and len({(e.island, e.run, e.trial) for e in stored}) == len(trials)
+    # each island holds its worker's simulations, in the order simulated
+    for i, r in enumerate(results):
+        np.testing.assert_array_equal([e.value for e in stored if e.island == f"w.w{i}"],
+                                      r.objectives)
+    # --write-interval 0: one trial per batch (start point, 3 generations, a tail of 1); else fewer
+    n_trials = [len(study_trials(storage, island_name("w", i))) for i in range(4)]
+    assert n_trials[2:] == [5, 5] and max(n_trials[:2]) < 5 and sum(n_trials) == len(trials)
+    assert "worker 2: 14 simulations" in second.stdout and "worker 0" not in second.stdout
+    assert f"study w: 4 islands, {len(trials)} trials holding 56 simulations (28 simulated by " \
+           "these workers)" in second.stdout

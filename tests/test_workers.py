@@ -18,7 +18,8 @@ from test_agents_doubles import QuadraticEnv
 import agents
 from agents import workers
 from agents.base import FalsificationResult
-from agents.cmaes import latest_run, open_storage, run_name, stored_evaluations, study_trials
+from agents.cmaes import (island_name, islands, latest_run, open_storage, run_name,
+                          stored_evaluations, study_trials)
 
 TESTS = Path(__file__).resolve().parent
 SLOW_S = 0.03  # seconds per evaluate() of the slow env: long enough to kill a worker mid-run
@@ -37,12 +38,12 @@ def make_slow_quadratic() -> SlowQuadraticEnv:
     return SlowQuadraticEnv()
 
 
-def _workers_cmd(url: str, out: Path, *, budget: int, seed: int = 0, env: str = "quadratic"):
+def _workers_cmd(url: str, out: Path, *, budget: int, env: str = "quadratic", extra=()):
     spec = {"quadratic": "test_agents_doubles:make_quadratic",
             "slow": "test_workers:make_slow_quadratic"}[env]
     return [sys.executable, "-m", "agents.workers", "--storage", url, "--study", "w",
             "--workers", "2", "--env", spec, "--budget", str(budget), "--popsize", "4",
-            "--seed", str(seed), "--out", str(out)]
+            "--out", str(out), *extra]
 
 
 def _env() -> dict:
@@ -51,31 +52,34 @@ def _env() -> dict:
 
 
 def _all_trials(url: str) -> list:
-    """Every trial (any state) of every study-run of study ``w``."""
+    """The trials (any state) of each study-run of each island of study ``w``, a list per run."""
     storage = open_storage(url)
-    trials = []
-    for k in range(latest_run(storage, "w") + 1):
-        trials += optuna.load_study(study_name=run_name("w", k), storage=storage).get_trials()
-    return trials
+    return [optuna.load_study(study_name=run_name(name, k), storage=storage).get_trials()
+            for name in islands(storage, "w") for k in range(latest_run(storage, name) + 1)]
 
 
 def _assert_consistent(url: str, param_dim: int) -> list:
-    """The study holds only complete trials, each a whole batch; returns its stored simulations."""
-    trials = _all_trials(url)
+    """The study holds only complete trials of whole batches, numbered 0..n-1 in each study-run;
+    returns its stored simulations."""
+    runs = _all_trials(url)
+    trials = [t for run in runs for t in run]
     assert {t.state for t in trials} == {optuna.trial.TrialState.COMPLETE}
     for t in trials:
-        batch = t.user_attrs["batch"]
-        assert isinstance(batch["generation"], int) and batch["generation"] >= -1
-        assert 1 <= len(batch["x"]) == len(batch["values"]) <= 4  # at most one population
-        assert all(len(x) == param_dim for x in batch["x"])
-        assert np.all(np.isfinite(batch["values"])) and t.value == max(batch["values"])
-    for k in range(latest_run(open_storage(url), "w") + 1):  # numbers 0..n-1 in each run
-        numbers = sorted(t.number for t in optuna.load_study(
-            study_name=run_name("w", k), storage=open_storage(url)).trials)
-        assert numbers == list(range(len(numbers)))
+        batches = t.user_attrs["batches"]
+        assert batches and t.value == max(v for b in batches for v in b["values"])
+        for b in batches:
+            assert isinstance(b["generation"], int) and b["generation"] >= -1
+            assert 1 <= len(b["x"]) == len(b["values"]) <= 4  # at most one population
+            assert all(len(x) == param_dim for x in b["x"]) and np.all(np.isfinite(b["values"]))
+    assert all(sorted(t.number for t in run) == list(range(len(run))) for run in runs)
     stored = stored_evaluations(open_storage(url), "w")
-    assert len(stored) == sum(len(t.user_attrs["batch"]["x"]) for t in trials)
+    assert len(stored) == sum(len(b["x"]) for t in trials for b in t.user_attrs["batches"])
     return stored
+
+
+def _island_values(stored, index: int) -> list[float]:
+    """The objectives stored in island ``index`` of study ``w``, in replay order."""
+    return [e.value for e in stored if e.island == island_name("w", index)]
 
 
 def test_two_workers_on_postgresql(pg_url, tmp_path):
@@ -84,18 +88,18 @@ def test_two_workers_on_postgresql(pg_url, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     results = [FalsificationResult.load(tmp_path / f"worker-{i}.json") for i in range(2)]
     assert [r.n_simulations for r in results] == [14, 14]
-    # simulations requested = stored, all trials complete, each number once in its study-run
+    # simulations requested = stored, all trials complete, each number once in its study-run,
+    # each island holding its worker's simulations in the order simulated
     stored = _assert_consistent(pg_url, QuadraticEnv().param_dim)
     assert len(stored) == 28
-    np.testing.assert_allclose(sorted(e.value for e in stored),
-                               sorted(np.concatenate([r.objectives for r in results])))
+    for i, r in enumerate(results):
+        np.testing.assert_array_equal(_island_values(stored, i), r.objectives)
     best = max(r.best_objective for r in results)
     assert max(e.value for e in stored) == best
     assert max(t.value for t in study_trials(open_storage(pg_url), "w")) == best
     n_trials = len(study_trials(open_storage(pg_url), "w"))
-    assert 28 / 4 <= n_trials < 28  # whole generations of 4, start points and tails
-    assert f"{n_trials} trials holding 28 simulations (28 simulated by these workers)" in (
-        proc.stdout)
+    assert f"study w: 2 islands, {n_trials} trials holding 28 simulations (28 simulated by these " \
+           "workers)" in proc.stdout
 
 
 def _children(pid: int) -> list[int]:
@@ -113,12 +117,16 @@ def _children(pid: int) -> list[int]:
 def test_sigkilled_worker_leaves_a_consistent_study_that_continues(kind, tmp_path, request):
     url = {"sqlite": f"sqlite:///{tmp_path}/w.db", "journal": f"journal:///{tmp_path}/w.log",
            "postgresql": None}[kind] or request.getfixturevalue("pg_url")
-    budget = 48
-    proc = subprocess.Popen(_workers_cmd(url, tmp_path / "a", budget=budget, env="slow"),
+    budget, interval = 120, ["--write-interval", "0.1"]
+    proc = subprocess.Popen(_workers_cmd(url, tmp_path / "a", budget=budget, env="slow",
+                                         extra=interval),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(), cwd=TESTS.parent)
     storage, deadline = open_storage(url), time.monotonic() + 120
-    while len(stored_evaluations(storage, "w")) < budget:  # half-way through the budgets: kill one
+    while True:  # both workers have stored some of their batches: kill one
+        stored = stored_evaluations(storage, "w")
+        if all(len(_island_values(stored, i)) >= 8 for i in range(2)):
+            break
         assert proc.poll() is None and time.monotonic() < deadline, "workers ended too early"
         time.sleep(0.05)
     victims = _children(proc.pid)
@@ -128,29 +136,33 @@ def test_sigkilled_worker_leaves_a_consistent_study_that_continues(kind, tmp_pat
     assert proc.returncode == 1, stdout + stderr
     failed = [line for line in stdout.splitlines() if "failed" in line]
     assert len(failed) == 1 and failed[0].endswith("failed: killed by signal SIGKILL"), stdout
-    survivor = 1 - int(failed[0].split()[1])
-    kept = FalsificationResult.load(tmp_path / "a" / f"worker-{survivor}.json")
+    victim = int(failed[0].split()[1])
+    kept = FalsificationResult.load(tmp_path / "a" / f"worker-{1 - victim}.json")
     assert kept.n_simulations == budget
-    assert f"worker {survivor}: {budget} simulations" in stdout and stderr == ""
-    # nothing RUNNING, nothing half-written; the survivor's simulations are all stored
+    assert f"worker {1 - victim}: {budget} simulations" in stdout and stderr == ""
+    # nothing RUNNING, nothing half-written; the survivor's island holds its simulations, the
+    # victim's the batches it wrote before it was killed
     stored = _assert_consistent(url, QuadraticEnv().param_dim)
-    before = len(stored)
-    assert budget <= before < 2 * budget
-    values = [e.value for e in stored]
-    assert all(np.isclose(values, v).any() for v in kept.objectives)
-    # running a worker again (what each worker process runs) continues the same study
-    again = agents.make("cmaes", storage=url, study_name="w", popsize=4).run(
-        QuadraticEnv(), 16, seed=10)
-    assert again.extras["resumed_simulations"] == before
+    np.testing.assert_array_equal(_island_values(stored, 1 - victim), kept.objectives)
+    before = [len(_island_values(stored, i)) for i in range(2)]
+    assert 8 <= before[victim] < budget
+    # running the workers again continues the same islands, each from its newest run
+    newest = [latest_run(open_storage(url), island_name("w", i)) for i in range(2)]
+    again = subprocess.run(_workers_cmd(url, tmp_path / "b", budget=16, extra=interval),
+                           capture_output=True, text=True, env=_env(), timeout=300,
+                           cwd=TESTS.parent, check=False)
+    assert again.returncode == 0, again.stdout + again.stderr
     after = _assert_consistent(url, QuadraticEnv().param_dim)
-    assert len(after) == before + 16
-    np.testing.assert_allclose([e.value for e in after[-16:]], again.objectives)  # stored last
-    assert again.extras["runs"][0] == latest_run(open_storage(url), "w") - len(
-        again.extras["runs"]) + 1  # it went on from the newest run, not from run 0
-    # no run was started over: run 0 has one start point, and no run has two
-    runs = latest_run(open_storage(url), "w") + 1
-    assert [e.generation for e in after if e.run == 0].count(-1) == 1
-    assert sum(e.generation == -1 for e in after) <= runs
+    for i in range(2):
+        r = FalsificationResult.load(tmp_path / "b" / f"worker-{i}.json")
+        assert r.extras["resumed_simulations"] == before[i] and r.extras["runs"][0] == newest[i]
+        assert len(_island_values(after, i)) == before[i] + 16
+        np.testing.assert_array_equal(_island_values(after, i)[-16:], r.objectives)  # stored last
+        # no run was started over: each run of the island has at most one start point
+        island = [e for e in after if e.island == island_name("w", i)]
+        assert all([e.generation for e in island if e.run == k].count(-1) <= 1
+                   for k in range(newest[i] + len(r.extras["runs"])))
+        assert [e.generation for e in island if e.run == 0].count(-1) == 1
 
 
 def test_torn_last_journal_line_is_cut_by_the_next_write(tmp_path):
