@@ -13,10 +13,11 @@ told), so every resumed run replays the same state from the storage.
 Two ways to write. With ``write_interval_s=0`` (the default) each batch is its own trial, written
 before it is told: several workers may then share a study-run, each reading only the trials it has
 not seen yet, and none after a write that no unread trial precedes. With ``write_interval_s > 0``
-the process must be the study-run's only writer: it tells each batch at once and stores the batches
-that have waited that long in one trial (and the rest at a restart and at the end of the run), so a
-kill loses at most that much work; a trial of another writer in its study-run is a
-:class:`ConfigError`. ``lftgym workers`` gives each worker its own study, an *island* named
+the process must be the study-run's only writer: it tells each batch at once and, once the oldest
+unsaved batch began simulating that long ago, stores the unsaved batches in one trial (the rest at a
+restart, at the end of the run and when a simulation fails), so a kill loses at most the batches
+begun in the last ``write_interval_s`` and the one in flight; a trial of another writer in its
+study-run is a :class:`ConfigError`. ``lftgym workers`` gives each worker its own study, an *island* named
 ``NAME.wI`` (:func:`island_name`, :func:`islands`). :func:`stored_evaluations` and
 :func:`study_trials` list what a study and its islands hold.
 Optuna 5 ignores ``restart_strategy``, so the IPOP restarts (Auger & Hansen 2005) are ours: when
@@ -350,7 +351,8 @@ class _Run:
         self.n_seen = 0  # trials of the study already filed (numbers 0 .. n_seen - 1)
         self.pending: dict[int, list[tuple[np.ndarray, float]]] = {}  # generation -> (x, value)
         self.unsaved: list[dict] = []  # batches not stored yet (already filed if buffered)
-        self.unsaved_since = 0.0  # time.monotonic() when the oldest unsaved batch came
+        self.unsaved_since = 0.0  # time.monotonic() when the oldest unsaved batch began simulating
+        self.shared = False  # another process was found writing to this (buffered) study-run
         self.best_history: list[float] = []  # best told objective after each told generation
         self.asks = 0  # generations asked by this process (a new sampling seed each time)
         self.converged = False
@@ -370,20 +372,21 @@ class _Run:
                 self._file(batch)
             self.n_seen += 1
 
-    def add(self, params: np.ndarray, values: np.ndarray, generation: int) -> None:
-        """Queue a simulated batch for :meth:`write` (and file it at once if buffered)."""
+    def add(self, params: np.ndarray, values: np.ndarray, generation: int, started: float) -> None:
+        """Queue a batch whose simulation began at ``started`` (``time.monotonic()``) for
+        :meth:`write`, and file it at once if buffered."""
         batch = {"generation": int(generation), "x": [[float(p) for p in x] for x in params],
                  "values": [float(v) for v in values]}
         if self.write_interval_s > 0:
             self._file(batch)
         if not self.unsaved:
-            self.unsaved_since = time.monotonic()
+            self.unsaved_since = started
         self.unsaved.append(batch)
 
     def write(self, force: bool = False) -> bool:
-        """Store the unsaved batches as one complete trial (one transaction) if they have waited
-        ``write_interval_s`` (or ``force``). Returns whether every stored trial is filed (else
-        :meth:`read`, which only an unbuffered writer needs).
+        """Store the unsaved batches as one complete trial (one transaction) once the oldest began
+        simulating ``write_interval_s`` ago (or with ``force``). Returns whether every stored trial
+        is filed (else :meth:`read`, which only an unbuffered writer needs).
 
         Raises
         ------
@@ -409,6 +412,7 @@ class _Run:
                     self._file(batch)
             return True
         if self.write_interval_s > 0:
+            self.shared = True
             raise ConfigError(
                 f"study {self.name!r} has {number - self.n_seen} trial(s) that this process did "
                 "not write: two writers share it, but a buffered writer (write_interval_s > 0; "
@@ -448,8 +452,8 @@ class CmaEs(Agent):
         Use separable CMA (diagonal covariance), cheaper in high dimension.
     write_interval_s : float
         0 (default): store each batch as its own trial, so several processes may share the study.
-        > 0: this process must be the study's only writer; it stores the batches that have
-        waited ``write_interval_s`` seconds in one trial, the rest at a restart and at the end.
+        > 0: this process must be the study's only writer; it stores its batches in one trial once
+        the oldest began simulating ``write_interval_s`` ago, the rest at a restart and at the end.
 
     Notes
     -----
@@ -571,10 +575,11 @@ class CmaEs(Agent):
             run.converged = self.restarts and self._should_restart(run, params, values, dim)
 
     # -- search -----------------------------------------------------------------------------------
-    def _store(self, run: _Run, params: np.ndarray, values: np.ndarray, generation: int,
-               dim: int) -> None:
-        """Queue a simulated batch, write what is due, tell every complete generation."""
-        run.add(params, values, generation)
+    def _simulate(self, run: _Run, evaluator: CountingEvaluator, params: np.ndarray, generation: int,
+                  dim: int) -> None:
+        """Simulate a batch, queue it, write what is due, tell every complete generation."""
+        started = time.monotonic()
+        run.add(params, evaluator.evaluate(params), generation, started)
         self._replay(run, dim, read=not run.write())
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
@@ -591,18 +596,23 @@ class CmaEs(Agent):
         while evaluator.remaining > 0:
             run, created = self._open_run(storage, k, dim, rng, seed)
             runs_used.append(run)
-            if created:  # the creator evaluates the start point
-                x0 = np.asarray([run.x0])
-                self._store(run, x0, evaluator.evaluate(x0), _START, dim)
-            else:
-                self._replay(run, dim)
-            while evaluator.remaining > 0 and not run.converged:
-                n = min(run.popsize, evaluator.remaining)
-                generation = run.optimizer.generation
-                run.optimizer.reseed_rng(_ask_seed(seed, rng, run.k, generation, run.asks))
-                run.asks += 1
-                params = 2.0 * np.array([run.optimizer.ask() for _ in range(n)]) - 1.0
-                self._store(run, params, evaluator.evaluate(params), generation, dim)
+            try:
+                if created:  # the creator evaluates the start point
+                    self._simulate(run, evaluator, np.asarray([run.x0]), _START, dim)
+                else:
+                    self._replay(run, dim)
+                while evaluator.remaining > 0 and not run.converged:
+                    n = min(run.popsize, evaluator.remaining)
+                    generation = run.optimizer.generation
+                    run.optimizer.reseed_rng(_ask_seed(seed, rng, run.k, generation, run.asks))
+                    run.asks += 1
+                    params = 2.0 * np.array([run.optimizer.ask() for _ in range(n)]) - 1.0
+                    self._simulate(run, evaluator, params, generation, dim)
+            except BaseException:  # a failed simulation, Ctrl-C: keep what was simulated before it
+                if not run.shared:
+                    with contextlib.suppress(Exception):
+                        run.write(force=True)
+                raise
             run.write(force=True)  # a restart or the end of the budget: nothing stays unsaved
             k = run.k + 1
         evaluator.result.extras.update(

@@ -3,9 +3,10 @@
 Worker ``i`` has index ``I = --first-worker + i``, its own env, seed ``--seed + I`` and its own
 study, island ``I`` (``STUDY.wI``: an independent IPOP-CMA-ES run family, see
 :func:`agents.cmaes.islands`), of which it is the only writer; so it never reads its study after
-joining it, and it stores the batches that have waited ``--write-interval`` seconds in one trial
-(one transaction), the rest at each restart and at its end: a killed worker loses at most that
-much work and leaves nothing RUNNING or half-written. Workers on other machines join the same
+joining it, and it stores its unsaved batches in one trial (one transaction) once the oldest began
+simulating ``--write-interval`` seconds ago, the rest at each restart and at its end: a killed
+worker loses at most the batches begun in that time and the one in flight, and leaves nothing
+RUNNING or half-written. Workers on other machines join the same
 study through an RDB URL with their own index range (``--first-worker``). Example::
 
     lftgym workers --storage journal:///tmp/lti.log --study lti20 --workers 2 \\
@@ -71,8 +72,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--first-worker", type=int, default=0,
                         help="index of the first worker here (another machine: the next free one)")
     parser.add_argument("--write-interval", type=float, default=WRITE_INTERVAL_S,
-                        help="a worker stores its simulated batches in one trial once they have "
-                             "waited this many seconds: what a kill may lose (default "
+                        help="a worker stores its simulated batches in one trial once the oldest "
+                             "began this many seconds ago: what a kill may lose (default "
                              f"{WRITE_INTERVAL_S:g}; 0: one trial per batch)")
     add_env_arguments(parser, "lti-20")
     parser.add_argument("--budget", type=int, default=200, help="simulations per worker")

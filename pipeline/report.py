@@ -235,15 +235,16 @@ def _finding_iv(res: dict) -> dict:
     bad = [m for m in both if gammas[m]["with"] < gammas[m]["without"] * (1 - RTOL)]
     if not bad:
         return {**out, "holds": True, "text": f"holds: gamma with Delta_E against without: {listing}{rest}"}
-    loose = [m for m in bad if any(_iqc(res, m, label).get("above_grid_optimum")
-                                   for label in ("error", "nominal"))]
+    # only a raised gamma without Delta_E can put it above the one with: raising that one widens the gap
+    loose = [m for m in bad if _iqc(res, m, "nominal").get("above_grid_solution")]
     tight = [m for m in bad if m not in loose]
     parts = []
     if loose:
         optima = ", ".join(f"{_g(_iqc(res, m, 'error').get('gamma_grid'))} against "
                            f"{_g(_iqc(res, m, 'nominal').get('gamma_grid'))} at m = {m}" for m in loose)
-        parts.append(f"at {_ms(loose)} a gamma was verified only above its grid optimum (Table III), so "
-                     f"the two bounds are not equally tight; their grid optima, with against without: {optima}")
+        parts.append(f"at {_ms(loose)} the gamma without Delta_E was verified only above its grid solution "
+                     f"(Table III), so the two bounds are not equally tight; their grid solutions, with against "
+                     f"without: {optima}")
     if tight:
         parts.append("adding Delta_E only enlarges the uncertainty set, so a smaller gamma with it is a "
                      f"solver accuracy problem at {_ms(tight)} (iqc.eps, iqc.grid)")
@@ -439,9 +440,9 @@ def _table_iii(res: dict) -> list[str]:
     notes = [f"- {key}: {entry['message']}" for key, entry in sorted(res["iqc"].items())
              if entry.get("message") and not entry.get("verified")]
     raised = [f"- {key}: {entry['message']}" for key, entry in sorted(res["iqc"].items())
-              if entry.get("above_grid_optimum")]
+              if entry.get("above_grid_solution")]
     L += [""] + (["Analyses without a verified gamma:", ""] + notes + [""] if notes else [])
-    L += ["Gammas verified only above their grid optimum (looser than the analysis can give with "
+    L += ["Gammas verified only above their grid solution (looser than the analysis can give with "
           "more refinement rounds, iqc.max_rounds):", ""] + raised + [""] if raised else []
     return L
 

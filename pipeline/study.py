@@ -560,7 +560,7 @@ def _iqc_summary(result) -> dict:
     return {"gamma": result.gamma, "verified": result.verified, "status": result.status,
             "message": result.message, "lmi_dim": result.lmi_dim, "gamma_grid": result.gamma_solver,
             "backoff": result.backoff,
-            "above_grid_optimum": result.verified and result.backoff > BACKOFF_LIMIT}
+            "above_grid_solution": result.verified and result.backoff > BACKOFF_LIMIT}
 
 
 def _scheduling(of_z: Callable[[np.ndarray], np.ndarray]):

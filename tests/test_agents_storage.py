@@ -203,6 +203,48 @@ def test_buffered_writer_that_shares_its_study_is_refused():
         agents.make("cmaes", write_interval_s=-1.0)
 
 
+def test_a_batch_slower_than_the_interval_is_stored_when_it_ends(monkeypatch):
+    # simulated time: each batch takes 10 s against an interval of 1 s, so each must be stored as
+    # soon as it is simulated (not after the next one: a kill would lose a whole batch more)
+    import agents.cmaes as cmaes_module
+    from agents.base import CountingEvaluator
+
+    clock = [0.0]
+    evaluate = CountingEvaluator.evaluate
+
+    def slow(self, params, **kwargs):
+        clock[0] += 10.0
+        return evaluate(self, params, **kwargs)
+
+    monkeypatch.setattr(cmaes_module.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(CountingEvaluator, "evaluate", slow)
+    storage = optuna.storages.InMemoryStorage()
+    agents.make("cmaes", storage=storage, study_name="t", popsize=4, restarts=False,
+                write_interval_s=1.0).run(QuadraticEnv(), 21, seed=0)
+    trials = study_trials(storage, "t")
+    assert [len(t.user_attrs["batches"]) for t in trials] == [1] * 6  # the start point, 5 generations
+
+
+class _FailingEnv(QuadraticEnv):
+    """The quadratic env; its fourth simulated batch raises."""
+
+    calls = 0
+
+    def evaluate(self, params, *, seed=None, return_info=False):
+        self.calls += 1
+        if self.calls == 4:
+            raise RuntimeError("simulator crashed")
+        return super().evaluate(params, seed=seed, return_info=return_info)
+
+
+def test_a_buffered_run_keeps_its_batches_when_a_simulation_fails():
+    storage = optuna.storages.InMemoryStorage()
+    agent = agents.make("cmaes", storage=storage, study_name="f", popsize=4, write_interval_s=1e9)
+    with pytest.raises(RuntimeError, match="simulator crashed"):
+        agent.run(_FailingEnv(), 40, seed=0)
+    assert [len(b["x"]) for t in study_trials(storage, "f") for b in t.user_attrs["batches"]] == [1, 4, 4]
+
+
 def test_islands_are_listed_and_summed():
     storage, env = optuna.storages.InMemoryStorage(), QuadraticEnv()
     results = {name: agents.make("cmaes", storage=storage, study_name=name, popsize=4,

@@ -183,10 +183,10 @@ def test_back_off_bisection_finds_the_smallest_back_off_that_holds():
         gamma2 = g2 * (1 - below)
         in_order = next(gamma2 * (1 + t) + t for t in _BACKOFF
                         if fd.fdi_holds(aug, fd.numeric_Q(aug, num_terms, gamma2 * (1 + t) + t, 0.0))[0])
-        found, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2)
-        assert found == in_order and found >= g2 * (1 - 1e-9) and lam0 < 0
-    none, (Q, failing, _) = _backed_off(aug, num_terms, 0.5 * g2)
-    assert none is None and failing.size and not fd.fdi_holds(aug, Q)[0]
+        found, t, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2)
+        assert found == in_order == gamma2 * (1 + t) + t and found >= g2 * (1 - 1e-9) and lam0 < 0
+    none, t, (Q, failing, _) = _backed_off(aug, num_terms, 0.5 * g2)
+    assert none is None and t is None and failing.size and not fd.fdi_holds(aug, Q)[0]
 
 
 def test_screened_round_is_refined_early_or_finished_to_the_cold_optimum():
@@ -218,10 +218,10 @@ def test_refinement_that_ends_unverified_is_verified_with_a_wider_back_off():
     z = np.exp(1j * np.linspace(0.0, np.pi, 200001))
     dense = np.abs((z - a[0, 0]) / ((z - a[0, 0]) ** 2 + a[1, 0] ** 2)).max()  # C (zI - A)^-1 B
     loose = analyze(lft, {}, solver="IPM", method="frequency", grid=1, max_rounds=1)
-    assert loose.verified and "raised" in loose.message
+    assert loose.verified and "raised" in loose.message and loose.backoff > 1e-3
     assert loose.gamma >= dense and loose.gamma_solver < 0.9 * dense
     normalised = loose.gamma_solver / loose.output_scale
     assert loose.gamma <= math.sqrt(2 * normalised ** 2 + 1) * loose.output_scale * (1 + 1e-12)
     tight = analyze(lft, {}, solver="IPM", method="frequency", grid=1, max_rounds=8)
-    assert tight.verified and "raised" not in tight.message
+    assert tight.verified and "raised" not in tight.message and tight.backoff <= 1e-3
     assert tight.gamma == pytest.approx(dense, rel=1e-4) and tight.gamma < loose.gamma

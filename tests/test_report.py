@@ -178,23 +178,26 @@ def test_coverage_plot_has_ticks_and_a_colour_bar():
 
 def test_table_iii_names_the_gammas_verified_above_their_grid_optimum(tmp_path):
     res = results()
-    res["iqc"]["0-error"] |= {"above_grid_optimum": True,
-                              "message": "verified with gamma^2 raised 0.98% above the grid optimum"}
+    res["iqc"]["0-error"] |= {"above_grid_solution": True,
+                              "message": "verified with gamma^2 raised 0.98% above the last round's grid solution"}
     config = load_config(quick=True)
     text = write_report(res, config, tmp_path, quick=True)["md"].read_text()
-    assert "Gammas verified only above their grid optimum" in text
-    assert "- 0-error: verified with gamma^2 raised 0.98% above the grid optimum" in text
+    assert "Gammas verified only above their grid solution" in text
+    assert "- 0-error: verified with gamma^2 raised 0.98% above the last round's grid solution" in text
     plain = write_report(results(), config, tmp_path / "plain", quick=True)["md"].read_text()
     assert "Gammas verified only above" not in plain
 
 
 def test_finding_iv_blames_a_loose_verification_not_the_solver():
     res = results()
-    res["iqc"]["0-nominal"] |= {"above_grid_optimum": True, "gamma_grid": 88.5}
+    res["iqc"]["0-nominal"] |= {"above_grid_solution": True, "gamma_grid": 88.5}
     res["iqc"]["0-error"] |= {"gamma": 89.0, "gamma_grid": 88.9}
     iv = findings(res)["iv_gamma_with_error_at_least_without"]
     assert iv["holds"] is False
-    assert "verified only above its grid optimum" in iv["reason"] and "88.9 against 88.5 at m = 0" in iv["reason"]
+    assert "verified only above its grid solution" in iv["reason"] and "88.9 against 88.5 at m = 0" in iv["reason"]
     assert "solver accuracy" not in iv["reason"]
-    res["iqc"]["0-nominal"]["above_grid_optimum"] = False
+    res["iqc"]["0-nominal"]["above_grid_solution"] = False
+    res["iqc"]["0-error"]["above_grid_solution"] = True   # a raised gamma with Delta_E explains nothing
+    assert "solver accuracy problem at m = 0" in findings(res)["iv_gamma_with_error_at_least_without"]["reason"]
+    res["iqc"]["0-error"]["above_grid_solution"] = False
     assert "solver accuracy problem at m = 0" in findings(res)["iv_gamma_with_error_at_least_without"]["reason"]

@@ -40,7 +40,7 @@ _SOLVER_DEFAULTS = {"SCS": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iters": 20000
 _BACKOFF = (0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3)
 """Back-offs ``t`` (verified ``gamma2 (1 + t) + t``) tried at the end of every round of the frequency route."""
 BACKOFF_LIMIT = _BACKOFF[-1]
-"""The largest back-off of a round's check: a gamma verified with a larger one is looser than the grid's."""
+"""The largest back-off of a round's check: a gamma verified with a larger one is looser than its grid solution."""
 _WIDE_BACKOFF = tuple(float(t) for t in np.geomspace(2e-3, 1.0, 28))
 """Back-offs tried once the refinement has ended unverified (up to ``2 gamma2 + 1``, in steps of 26 %)."""
 
@@ -455,12 +455,12 @@ def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -
         gamma2 = float(g.value)
         num_terms, problems = _numeric(mults, aug)
         Pv = P.value if aug.nX else P
-        verified_g, lam = None, None
+        verified_g, backoff, lam = None, None, None
         for t in _BACKOFF if not problems else ():
             g_try = gamma2 * (1 + t) + t
             lam = max_eig(lmi(aug, Pv, quadratic_form(num_terms, Fy, Fd, g_try, 0.0)))
             if lam < 0:
-                verified_g = g_try
+                verified_g, backoff = g_try, t
                 break
         t_verify += time.perf_counter() - t1
         if verified_g is not None or problems:
@@ -470,8 +470,7 @@ def _run_kyp(aug, mults, terms, cons, solver, options, eps, verbose, t0, base) -
                   multipliers={m.name: m.found() for m in mults})
     res.solver_status, res.verify_time = status, t_verify
     if verified_g is not None:
-        res.gamma, res.verified = math.sqrt(verified_g), True
-        res.backoff = (verified_g - gamma2) / (gamma2 + 1.0)
+        res.gamma, res.verified, res.backoff = math.sqrt(verified_g), True, backoff
         res.message = f"margin eps = {margin.value:g}" + (" (re-solved)" if attempt else "")
     else:
         res.message = "; ".join(problems) or f"LMI at the returned point has eigenvalue {lam:.3e} >= 0"
@@ -488,26 +487,26 @@ def _new_frequencies(candidates: np.ndarray, grid: np.ndarray, tol: float = 1e-6
 
 
 def _backed_off(aug: Augmented, num_terms, gamma2: float, largest: tuple | None = None,
-                ladder: tuple = _BACKOFF) -> tuple[float | None, tuple]:
+                ladder: tuple = _BACKOFF) -> tuple[float | None, float | None, tuple]:
     """The smallest ``gamma2 (1 + t) + t``, t in ``ladder``, whose FDI holds on the whole circle.
 
     ``Lambda`` contains ``-gamma2 Phi^* Fd' Fd Phi``, so it only decreases as gamma2 grows: where
     the largest back-off fails, every smaller one does. The smallest back-off is checked first
     (no back-off is enough most often), then the largest (a round that needs refining costs two
     checks instead of eight), then the smallest that holds is found by bisection (three checks
-    more). Returns the verified gamma2 or None, and ``(Q, failing, lam0)`` of
+    more). Returns the verified gamma2 and its ``t`` (or None, None), and ``(Q, failing, lam0)`` of
     :func:`~pipeline.iqc.frequency.fdi_holds` for it (for the largest back-off when none holds).
     Every gamma2 returned passed the check itself. ``largest``: the outcome ``(ok, (Q, failing,
     lam0))`` of the largest back-off's check when already known (a failed one is all it takes).
     """
     if largest is not None and not largest[0]:
-        return None, largest[1]
+        return None, None, largest[1]
     ok, best = _check_backoff(aug, num_terms, gamma2, ladder[0])
     if ok:
-        return gamma2 * (1 + ladder[0]) + ladder[0], best
+        return gamma2 * (1 + ladder[0]) + ladder[0], ladder[0], best
     ok, best = largest or _check_backoff(aug, num_terms, gamma2, ladder[-1])
     if not ok:
-        return None, best
+        return None, None, best
     lo, hi = 0, len(ladder) - 1                 # ladder[hi] holds, ladder[lo] fails
     while hi - lo > 1:
         mid = (lo + hi) // 2
@@ -516,7 +515,7 @@ def _backed_off(aug: Augmented, num_terms, gamma2: float, largest: tuple | None 
             hi, best = mid, out
         else:
             lo = mid
-    return gamma2 * (1 + ladder[hi]) + ladder[hi], best
+    return gamma2 * (1 + ladder[hi]) + ladder[hi], ladder[hi], best
 
 
 def _check_backoff(aug: Augmented, num_terms, gamma2: float, t: float) -> tuple[bool, tuple]:
@@ -617,7 +616,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
         num_terms, problems = _numeric(mults, aug)
         verified_g, lam0 = None, None
         if not problems:
-            verified_g, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2, largest)
+            verified_g, backoff, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2, largest)
         if verified_g is not None or problems:
             t_verify += time.perf_counter() - t1
             break
@@ -636,7 +635,7 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
     widened = verified_g is None and not problems
     if widened:  # the multipliers of the last round, with a larger gamma to absorb their failures
         t1, narrow_failing = time.perf_counter(), failing
-        verified_g, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2, ladder=_WIDE_BACKOFF)
+        verified_g, backoff, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2, ladder=_WIDE_BACKOFF)
         t_verify += time.perf_counter() - t1
     res = _finish(n_var, aug, "verified" if verified_g is not None else "unverified", "",
                   t_build, t_solve, base, gamma_solver=math.sqrt(max(gamma2, 0.0)), max_eig=lam0,
@@ -644,13 +643,14 @@ def _run_frequency(aug, mults, terms, cons, solver, options, eps, grid, max_roun
                   ipm_iterations=iterations)
     res.solver_status, res.verify_time = status, t_verify
     if verified_g is not None:
-        res.gamma, res.verified = math.sqrt(verified_g), True
-        res.backoff = (verified_g - gamma2) / (gamma2 + 1.0)
+        res.gamma, res.verified, res.backoff = math.sqrt(verified_g), True, backoff
         if widened:
-            res.message = (f"verified with gamma^2 raised {verified_g / gamma2 - 1:.2%} above the "
-                           f"grid optimum: at back-offs up to {BACKOFF_LIMIT:g} its multipliers' "
-                           f"inequality still failed between grid points near w = "
-                           f"{np.round(narrow_failing, 4).tolist()} when the refinement ended")
+            raised = (f"{verified_g / gamma2 - 1:.2%} above" if gamma2 > 0 else
+                      f"from {gamma2:.3g} to {verified_g:.3g}, normalised, above")
+            res.message = (f"verified with gamma^2 raised {raised} the last round's grid solution: "
+                           f"at back-offs up to {BACKOFF_LIMIT:g} its multipliers' inequality still "
+                           f"failed between grid points near w = {np.round(narrow_failing, 4).tolist()} "
+                           "when the refinement ended")
     else:
         res.message = "; ".join(problems) or (f"frequency-domain inequality fails near w = "
                                               f"{np.round(failing, 4).tolist()}")

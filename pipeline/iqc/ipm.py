@@ -540,18 +540,17 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
         rhs_p = sum(b.adjoint(M, n) for b, M in zip(P.blocks, SrZ)) + P.G.T @ (z * rp_s / s) - P.c
 
         def direction(sigma_mu, corr=None):
+            C, c = corr if corr is not None else ([0.0] * len(S), 0.0)
             rhs = rhs_p
-            if corr is not None:
-                R = [sigma_mu * Si - C for Si, C in zip(Sinv, corr[0])]
-                rhs = rhs + sum(b.adjoint(Ri, n) for b, Ri in zip(P.blocks, R)) \
-                    + P.G.T @ ((sigma_mu - corr[1]) / s)
+            if sigma_mu or corr is not None:
+                R = [sigma_mu * Si - Ci for Si, Ci in zip(Sinv, C)]
+                rhs = rhs + sum(b.adjoint(Ri, n) for b, Ri in zip(P.blocks, R)) + P.G.T @ ((sigma_mu - c) / s)
             dx = solve(rhs)
             Adx = [b.apply(dx) for b in P.blocks]
             dS = [a - r for a, r in zip(Adx, rp)]
-            dZ = [_herm(sigma_mu * Si - Zi - Si @ d @ Zi - (0 if corr is None else C))
-                  for Si, Zi, d, C in zip(Sinv, Z, dS, corr[0] if corr else [0] * len(S))]
+            dZ = [_herm(sigma_mu * Si - Zi - Si @ d @ Zi - Ci) for Si, Zi, d, Ci in zip(Sinv, Z, dS, C)]
             ds = P.G @ dx - rp_s
-            dz = (sigma_mu - z * ds - s * z - (0 if corr is None else corr[1])) / s
+            dz = (sigma_mu - z * ds - s * z - c) / s
             return dx, Adx, dS, dZ, ds, dz
 
         def steps(dS, dZ, ds, dz):
