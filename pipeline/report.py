@@ -25,13 +25,12 @@ import numpy as np
 
 from agents.base import jsonable
 from pipeline.config import StudyConfig, load_config
+from pipeline.plots import write_plots
+from pipeline.results import bound, iqc_entry, pairs_of, sig4
 
 #: relative tolerance of the comparisons in the findings (solver accuracy)
 RTOL = 1e-6
 
-#: the error pairs, in the order of Table II
-PAIRS = ("eom", "iqc")
-PAIR_TEXT = {"eom": "EOM only (the paper's Delta_E)", "iqc": "what the IQC sees"}
 #: the performance output the gains are measured on
 OUTPUT = "the performance output (x_bar on the UAS, y on a small system)"
 
@@ -40,7 +39,6 @@ def _output(res: dict) -> str:
     """The name of the performance output of this run's system."""
     return "x_bar" if res["system"] == "uas" else "y"
 
-_NOT_ANALYSED = {"gamma": None, "verified": False, "status": "not analysed", "lmi_dim": None, "seconds": None}
 
 GLOSSARY = (
     ("d", "the disturbance, normalised: each channel in units of its physical intensity; every gain "
@@ -68,41 +66,6 @@ def _judged(errors: dict) -> str:
     return "eom" if errors and all("eom" in e for e in errors.values()) else "iqc"
 
 
-def _pairs(errors: dict) -> list[str]:
-    """The error pairs this run has, in the order of :data:`PAIRS`."""
-    return [p for p in PAIRS if errors and all(p in e for e in errors.values())]
-
-
-def _bound(e: dict) -> float:
-    """The larger of the agent's and Monte Carlo's bound of one error pair."""
-    values = [v for v in (e.get("agent_bound"), e.get("mc_bound")) if v is not None]
-    return max(values)
-
-
-def _beta(entry: dict) -> float:
-    """The Delta_E bound the IQC analysis uses: the ``iqc`` pair's larger bound (agent, Monte Carlo).
-
-    Parameters
-    ----------
-    entry : dict
-        ``res["error_gain"][m]``: ``{"iqc": E, "eom": E}``.
-    """
-    return _bound(entry["iqc"])
-
-
-def _iqc(res: dict, m: int, label: str) -> dict:
-    return res["iqc"].get(f"{m}-{label}", _NOT_ANALYSED)
-
-
-def _g(v: Any) -> str:
-    """A number to four significant digits ("-" for a missing one)."""
-    if v is None:
-        return "-"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    return format(float(v), ".4g")
-
-
 def _s(v: Any) -> str:
     """Seconds to one decimal ("-" for a missing one)."""
     return "-" if v is None else f"{float(v):.1f}"
@@ -127,7 +90,7 @@ def _invalid_text(inv: dict | None) -> str:
 def _finding_i(res: dict) -> dict:
     rows = sorted(res["cfnn"], key=lambda r: r["m"])
     t_l = {r["m"]: r["train_loss"] for r in rows}
-    listing = ", ".join(f"{_g(r['train_loss'])} at m = {r['m']}" for r in rows)
+    listing = ", ".join(f"{sig4(r['train_loss'])} at m = {r['m']}" for r in rows)
     if len(rows) < 2:
         return {"holds": None, "T_L": t_l,
                 "reason": f"{len(rows)} reduced size(s) trained (the LPV model has l = "
@@ -137,8 +100,8 @@ def _finding_i(res: dict) -> dict:
     bad = [(a, b) for a, b in zip(rows, rows[1:]) if a["train_loss"] < b["train_loss"] * (1 - RTOL)]
     if not bad:
         return {"holds": True, "T_L": t_l, "text": f"holds: T_L = {listing}"}
-    why = "; ".join(f"T_L at m = {a['m']} ({_g(a['train_loss'])}) is below T_L at m = {b['m']} "
-                    f"({_g(b['train_loss'])})" for a, b in bad)
+    why = "; ".join(f"T_L at m = {a['m']} ({sig4(a['train_loss'])}) is below T_L at m = {b['m']} "
+                    f"({sig4(b['train_loss'])})" for a, b in bad)
     cut = [r["m"] for r in rows if r.get("stopped") in ("epochs", "time")]
     reason = (f"the training at {_ms(cut)} ended at its epoch or time limit (cfnn.epochs, cfnn.max_seconds), "
               "not by early stopping, so its loss is not the converged one"
@@ -150,8 +113,8 @@ def _finding_ii(res: dict) -> dict:
     errors = res["error_gain"]
     ms = sorted(errors)
     pair = _judged(errors)
-    bounds = {m: _bound(errors[m][pair]) for m in ms}
-    listing = ", ".join(f"{_g(bounds[m])} at m = {m}" for m in ms)
+    bounds = {m: bound(errors[m][pair]) for m in ms}
+    listing = ", ".join(f"{sig4(bounds[m])} at m = {m}" for m in ms)
     if len(ms) < 2:
         return {"holds": None, "bound": bounds, "reason": "fewer than two m", "text": "not checked: fewer than two m"}
     bad = [(a, b) for a, b in zip(ms, ms[1:]) if bounds[a] < bounds[b] * (1 - RTOL)]
@@ -159,7 +122,7 @@ def _finding_ii(res: dict) -> dict:
         return {"holds": True, "bound": bounds, "pair": pair,
                 "text": f"holds ({pair} pair; the larger of the two searches' bounds): {listing}"}
     budget = errors[ms[0]][pair]["budget"]
-    why = "; ".join(f"at m = {b} it is {_g(bounds[b])}, above {_g(bounds[a])} at m = {a}" for a, b in bad)
+    why = "; ".join(f"at m = {b} it is {sig4(bounds[b])}, above {sig4(bounds[a])} at m = {a}" for a, b in bad)
     invalid = {m: errors[m][pair].get("agent_invalid", {}).get("total", 0) for m in ms}
     reason = (f"each bound is the largest ratio found in {budget} simulations per search (a lower bound of "
               "the true gain of Delta_E), so a search that falls short at the smaller m, or a true gain that "
@@ -189,7 +152,7 @@ def _finding_iii(res: dict) -> dict:
                 "text": "not checked: Monte Carlo did not run (error_gain.monte_carlo = false)"}
     lost = [m for m in with_mc if per_m[m]["falsification"] < per_m[m]["monte_carlo"] * (1 - RTOL)]
     budget = per_m[with_mc[0]]["budget"]
-    listing = ", ".join(f"{_g(per_m[m]['falsification'])} against {_g(per_m[m]['monte_carlo'])} at m = {m}"
+    listing = ", ".join(f"{sig4(per_m[m]['falsification'])} against {sig4(per_m[m]['monte_carlo'])} at m = {m}"
                         for m in with_mc)
     if not lost:
         return {**out, "holds": True, "text": f"holds ({pair} pair, {budget} simulations each): {agent} "
@@ -198,7 +161,7 @@ def _finding_iii(res: dict) -> dict:
                 if per_m[m]["falsification"] > 0) if any(per_m[m]["falsification"] > 0 for m in lost) else None
     late = [m for m in lost if _best_index(errors[m][pair].get("agent_curve")) >= 0.75 * budget]
     reason = (f"Monte Carlo found the larger ratio at {_ms(lost)} in the same budget of {budget} simulations"
-              + (f", by up to {_g(100 * (worst - 1))} %" if worst is not None else ""))
+              + (f", by up to {sig4(100 * (worst - 1))} %" if worst is not None else ""))
     if late:
         reason += (f"; {agent}'s best came in the last quarter of its budget at {_ms(late)} (still improving: "
                    "the budget is too small for it)")
@@ -215,10 +178,10 @@ def _best_index(curve) -> int:
 
 def _finding_iv(res: dict) -> dict:
     ms = sorted(res["error_gain"])
-    gammas = {m: {"without": _iqc(res, m, "nominal")["gamma"], "with": _iqc(res, m, "error")["gamma"],
-                  "status_without": _iqc(res, m, "nominal")["status"], "status_with": _iqc(res, m, "error")["status"],
-                  "verified_without": _iqc(res, m, "nominal")["verified"],
-                  "verified_with": _iqc(res, m, "error")["verified"]} for m in ms}
+    gammas = {m: {"without": iqc_entry(res, m, "nominal")["gamma"], "with": iqc_entry(res, m, "error")["gamma"],
+                  "status_without": iqc_entry(res, m, "nominal")["status"], "status_with": iqc_entry(res, m, "error")["status"],
+                  "verified_without": iqc_entry(res, m, "nominal")["verified"],
+                  "verified_with": iqc_entry(res, m, "error")["verified"]} for m in ms}
     both = [m for m in ms if gammas[m]["verified_with"] and gammas[m]["verified_without"]]
     out = {"gamma": gammas, "checked_m": both}
     unverified: dict[str, list[int]] = {}
@@ -230,18 +193,18 @@ def _finding_iv(res: dict) -> dict:
     if not both:
         return {**out, "holds": None, "reason": "no m has both gammas verified",
                 "text": f"not checked: no m has both gammas verified (status with / without Delta_E: {statuses})"}
-    listing = ", ".join(f"{_g(gammas[m]['with'])} against {_g(gammas[m]['without'])} at m = {m}" for m in both)
+    listing = ", ".join(f"{sig4(gammas[m]['with'])} against {sig4(gammas[m]['without'])} at m = {m}" for m in both)
     rest = f"; without both gammas verified (status with / without Delta_E): {statuses}" if statuses else ""
     bad = [m for m in both if gammas[m]["with"] < gammas[m]["without"] * (1 - RTOL)]
     if not bad:
         return {**out, "holds": True, "text": f"holds: gamma with Delta_E against without: {listing}{rest}"}
     # only a raised gamma without Delta_E can put it above the one with: raising that one widens the gap
-    loose = [m for m in bad if _iqc(res, m, "nominal").get("above_grid_solution")]
+    loose = [m for m in bad if iqc_entry(res, m, "nominal").get("above_grid_solution")]
     tight = [m for m in bad if m not in loose]
     parts = []
     if loose:
-        optima = ", ".join(f"{_g(_iqc(res, m, 'error').get('gamma_grid'))} against "
-                           f"{_g(_iqc(res, m, 'nominal').get('gamma_grid'))} at m = {m}" for m in loose)
+        optima = ", ".join(f"{sig4(iqc_entry(res, m, 'error').get('gamma_grid'))} against "
+                           f"{sig4(iqc_entry(res, m, 'nominal').get('gamma_grid'))} at m = {m}" for m in loose)
         parts.append(f"at {_ms(loose)} the gamma without Delta_E was verified only above its grid solution "
                      f"(Table III), so the two bounds are not equally tight; their grid solutions, with against "
                      f"without: {optima}")
@@ -263,9 +226,9 @@ def _finding_v(res: dict, gammas: dict) -> dict:
            "violations": [m for m, r in ratios.items() if r > 1 + RTOL]}
     if not ratios:
         return {**out, "holds": None, "reason": "no gamma with Delta_E was verified",
-                "text": f"not checked: no gamma with Delta_E was verified (falsified lower bound {_g(gain)})"}
-    listing = "; ".join(f"m = {m}: {_g(gain)} <= gain <= {_g(upper[m])} (ratio {_g(r)}, gap a factor "
-                        f"{_g(1 / r) if r > 0 else '-'})" for m, r in ratios.items())
+                "text": f"not checked: no gamma with Delta_E was verified (falsified lower bound {sig4(gain)})"}
+    listing = "; ".join(f"m = {m}: {sig4(gain)} <= gain <= {sig4(upper[m])} (ratio {sig4(r)}, gap a factor "
+                        f"{sig4(1 / r) if r > 0 else '-'})" for m, r in ratios.items())
     if not out["violations"]:
         return {**out, "holds": True,
                 "text": f"holds: {listing}. The true gain lies between the two: the gap is what this run "
@@ -354,29 +317,29 @@ def _markdown(res: dict, found: dict, plots: list[str], run: dict, config: Study
     L += [""] + _glossary()
     disc = cov["discrepancy"][-1] if cov["discrepancy"] else None
     L += ["## Model", "",
-          f"Sample time {_g(res['dt'])} s. The LPV model has l = {len(res['lpv']['params'])} scheduling "
+          f"Sample time {sig4(res['dt'])} s. The LPV model has l = {len(res['lpv']['params'])} scheduling "
           f"parameter{'' if len(res['lpv']['params']) == 1 else 's'} rho = {', '.join(res['lpv']['params'])} "
           f"(priority order {', '.join(res['lpv']['order'])}); "
           f"the full LFT's Delta has size {res['lft']['delta_size']} (blocks "
           f"{', '.join(f'{k}: {v}' for k, v in res['lft']['block_sizes'].items())}).", "",
           f"Coverage data: {cov['method']}, {cov['n_runs']} runs in the database, {cov['rejected']} rejected "
           f"(V_i < L_v), {len(cov['selected'])} selected with {cov['n_samples']} samples "
-          f"(MD discrepancy {_g(disc)} over {', '.join(cov.get('selection_variables', []))}).", ""]
+          f"(MD discrepancy {sig4(disc)} over {', '.join(cov.get('selection_variables', []))}).", ""]
     L += _coverage_lines(cov, res.get("models", {}))
     L += ["## Table I: CFNN reduction (losses: the data term of eq. (13))", ""]
     if res["cfnn"]:
         L += ["| m | T_L | V_L | PCA T_L | PCA V_L | Delta size | PCA Delta size | epochs (best; ended by) | time s |",
               "|---|---|---|---|---|---|---|---|---|"]
         for r in sorted(res["cfnn"], key=lambda r: -r["m"]):
-            L.append(f"| {r['m']} | {_g(r['train_loss'])} | {_g(r['val_loss'])} | {_g(r['pca_train_loss'])} "
-                     f"| {_g(r['pca_val_loss'])} | {_g(r['delta_size'])} | {_g(r['pca_delta_size'])} "
-                     f"| {r['epochs']} ({_g(r.get('best_epoch'))}; {r.get('stopped', '-')}) | {_s(r['seconds'])} |")
+            L.append(f"| {r['m']} | {sig4(r['train_loss'])} | {sig4(r['val_loss'])} | {sig4(r['pca_train_loss'])} "
+                     f"| {sig4(r['pca_val_loss'])} | {sig4(r['delta_size'])} | {sig4(r['pca_delta_size'])} "
+                     f"| {r['epochs']} ({sig4(r.get('best_epoch'))}; {r.get('stopped', '-')}) | {_s(r['seconds'])} |")
     else:
         L.append(f"No reduction: the LPV model has l = {len(res['lpv']['params'])} parameter(s).")
     ch = res["choice"]
     analysed = sorted({int(k.split("-")[0]) for k in res["iqc"]})
     L += ["", f"Chosen m: {', '.join(map(str, ch['chosen']))} (the reduced sizes whose Delta is at most "
-          f"{_g(ch['rule']['max_ratio'])} times the full LFT's {ch['full_delta_size']}, with m = 0 and m = l); "
+          f"{sig4(ch['rule']['max_ratio'])} times the full LFT's {ch['full_delta_size']}, with m = 0 and m = l); "
           f"each gets a Delta_E bound (Table II). Analysed by the IQC (iqc.ms): "
           f"{', '.join(map(str, analysed)) or 'none'}.{_not_chosen(config, ch['chosen'])}", ""]
     L += _table_ii(res) + _table_iii(res) + _sandwich(res, found) + _disturbance(res)
@@ -411,13 +374,13 @@ def _table_ii(res: dict) -> list[str]:
          "|---|---|---|---|---|---|---|---|"]
     agent = None
     for m in sorted(errors):
-        for pair in _pairs(errors):
+        for pair in pairs_of(errors):
             e = errors[m][pair]
             agent = e["agent"] + (" started from the worst case of the linear loop at trim (model seeding)"
                                   if e.get("model_seed") else "")
             same = f" (= {e['same_as']})" if e.get("same_as") else ""
-            L.append(f"| {m} | {res['models'][m]['delta_size']} | {pair}{same} | {_g(e['agent_bound'])} "
-                     f"| {_g(e.get('mc_bound'))} | {e['budget']} | {_invalid_text(e.get('agent_invalid'))} / "
+            L.append(f"| {m} | {res['models'][m]['delta_size']} | {pair}{same} | {sig4(e['agent_bound'])} "
+                     f"| {sig4(e.get('mc_bound'))} | {e['budget']} | {_invalid_text(e.get('agent_invalid'))} / "
                      f"{_invalid_text(e.get('mc_invalid'))} | {_s(e.get('agent_seconds'))} / "
                      f"{_s(e.get('mc_seconds'))} |")
     L += ["", f"Falsifier: {agent or '-'}; the IQC analysis uses the larger of the two bounds of the iqc pair."
@@ -433,9 +396,9 @@ def _table_iii(res: dict) -> list[str]:
          "(with / without) | time s (with / without) |",
          "|---|---|---|---|---|---|---|"]
     for m in sorted(res["error_gain"]):
-        w, n = _iqc(res, m, "error"), _iqc(res, m, "nominal")
-        L.append(f"| {m} | {_g(w['gamma'])} | {_g(n['gamma'])} | {w['status']} / {n['status']} "
-                 f"| {_g(w.get('beta'))} | {_g(w['lmi_dim'])} / {_g(n['lmi_dim'])} "
+        w, n = iqc_entry(res, m, "error"), iqc_entry(res, m, "nominal")
+        L.append(f"| {m} | {sig4(w['gamma'])} | {sig4(n['gamma'])} | {w['status']} / {n['status']} "
+                 f"| {sig4(w.get('beta'))} | {sig4(w['lmi_dim'])} / {sig4(n['lmi_dim'])} "
                  f"| {_s(w['seconds'])} / {_s(n['seconds'])} |")
     notes = [f"- {key}: {entry['message']}" for key, entry in sorted(res["iqc"].items())
              if entry.get("message") and not entry.get("verified")]
@@ -450,20 +413,20 @@ def _table_iii(res: dict) -> list[str]:
 def _sandwich(res: dict, found: dict) -> list[str]:
     s = res["sandwich"]
     item = found["v_sandwich_falsified_gain_below_gamma"]
-    horizon = f" over a horizon of {_g(s['horizon_s'])} s" if s.get("horizon_s") is not None else ""
+    horizon = f" over a horizon of {sig4(s['horizon_s'])} s" if s.get("horizon_s") is not None else ""
     invalid = s.get("invalid")
     excluded = ("" if invalid is None else " (none cut short)" if not invalid["total"] else
                 f" ({_invalid_text(invalid)} of them cut short, counted up to their last valid sample)")
     z = _output(res)
     L = [f"## Sandwich: the nonlinear loop's gain from d to {z}", "",
          f"{s['agent']}{' (model-seeded)' if s.get('model_seed') else ''} searched d{horizon} in {s['n_simulations']} simulations{excluded} and found the "
-         f"ratio ||{z}|| / ||d|| = {_g(s['gain'])}: a lower bound of the nonlinear loop's gain. The IQC gamma "
+         f"ratio ||{z}|| / ||d|| = {sig4(s['gain'])}: a lower bound of the nonlinear loop's gain. The IQC gamma "
          "with Delta_E is an upper bound, so the true gain lies between the two.", ""]
     if item["ratio"]:
         L += ["| m | lower bound (falsified) | gamma with Delta_E | ratio | upper / lower |", "|---|---|---|---|---|"]
         for m, r in item["ratio"].items():
-            L.append(f"| {m} | {_g(s['gain'])} | {_g(item['gamma_with_error'][m])} | {_g(r)} "
-                     f"| {_g(1 / r) if r > 0 else '-'} |")
+            L.append(f"| {m} | {sig4(s['gain'])} | {sig4(item['gamma_with_error'][m])} | {sig4(r)} "
+                     f"| {sig4(1 / r) if r > 0 else '-'} |")
         L += ["", "A ratio near 1 pins the gain down; a small ratio leaves a gap that this run cannot "
               "attribute: the search may not have found the worst disturbance, the IQC bound may be "
               "conservative, or both.", ""]
@@ -479,14 +442,14 @@ def _disturbance(res: dict) -> list[str]:
     L = ["## The disturbance d", "", "Each channel of d in units of its physical intensity:", "",
          "| channel | unit | scale |", "|---|---|---|"]
     for name, unit, scale in zip(dist["channels"], dist["units"], dist["scale"]):
-        L.append(f"| {name} | {unit} | {_g(scale)} |")
+        L.append(f"| {name} | {unit} | {sig4(scale)} |")
     if dist.get("hinf_by_group"):
         before = dist.get("hinf_by_group_physical", {})
         L += ["", "H-inf norm of the linear loop from each group of channels of d to x_bar, in these units "
               "and in the physical units used before (sensor noise in the states' units, turbulence per "
               "unit variance of its held samples):", "",
               "| group | H-inf norm (normalised d) | before (physical units) |", "|---|---|---|"]
-        L += [f"| {g} | {_g(v)} | {_g(before[g]) if g in before else '-'} |" for g, v in dist["hinf_by_group"].items()]
+        L += [f"| {g} | {sig4(v)} | {sig4(before[g]) if g in before else '-'} |" for g, v in dist["hinf_by_group"].items()]
     return L + [""]
 
 
@@ -495,212 +458,20 @@ def _coverage_lines(cov: dict, models: dict) -> list[str]:
     L = []
     if cov.get("range_fraction"):
         L += ["Share of each selection variable's envelope range spanned by the selected samples: "
-              + ", ".join(f"{v} {_g(f)}" for v, f in cov["range_fraction"].items()) + ".", ""]
+              + ", ".join(f"{v} {sig4(f)}" for v, f in cov["range_fraction"].items()) + ".", ""]
     for v, check in (cov.get("rate_check") or {}).items():
         L += [f"Largest increment of {v} per sample over consecutive samples of the selected runs: "
-              f"{_g(check['rate'])}, beside the kinematics: max |p| dt = {_g(check['p_max_dt'])}, "
-              f"max |{v}'| dt = {_g(check['phi_dot_max_dt'])}.", ""]
+              f"{sig4(check['rate'])}, beside the kinematics: max |p| dt = {sig4(check['p_max_dt'])}, "
+              f"max |{v}'| dt = {sig4(check['phi_dot_max_dt'])}.", ""]
     rows = [(m, name, b) for m, entry in sorted(models.items(), key=lambda kv: int(kv[0]))
             for name, b in entry.get("bounds", {}).items()]
     if rows:
         L += ["SLTV descriptions given to the IQC (range and largest increment per sample, from "
               "consecutive samples of the selected runs):", "",
               "| m | parameter | lower | upper | rate |", "|---|---|---|---|---|"]
-        L += [f"| {m} | {name} | {_g(b['range'][0])} | {_g(b['range'][1])} | {_g(b['rate'])} |" for m, name, b in rows]
+        L += [f"| {m} | {name} | {sig4(b['range'][0])} | {sig4(b['range'][1])} | {sig4(b['rate'])} |" for m, name, b in rows]
         L += [""]
     return L
-
-
-# ---------------------------------------------------------------------------------------- plots
-def _integer_m(ax, ms) -> None:
-    ax.set_xticks(list(ms))
-    ax.set_xlabel("m (0: linearised, l: full LPV)")
-
-
-def _log_if_wide(ax, values, axis: str = "y", span: float = 20.0) -> None:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x) and x > 0], float)
-    if v.size and v.max() / v.min() > span:
-        (ax.set_yscale if axis == "y" else ax.set_xscale)("log")
-
-
-def _plots(res: dict, out: Path) -> list[str]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    made = []
-
-    def save(fig, name: str, *, dpi: int = 110) -> None:
-        fig.savefig(out / name, dpi=dpi, bbox_inches="tight")
-        plt.close(fig)
-        made.append(name)
-
-    if res["cfnn"]:
-        fig = _plot_cfnn(plt, res)
-        save(fig, "cfnn_loss.png")
-    if res["error_gain"]:
-        save(_plot_falsification(plt, res), "falsification.png")
-        save(_plot_error_bounds(plt, res), "delta_e.png")
-        save(_plot_gamma(plt, res), "gamma.png")
-    unit = np.asarray(res["coverage"]["unit_samples"])
-    if unit.size:
-        save(_plot_coverage(plt, res, unit), "coverage.png", dpi=90)
-    return made
-
-
-def _plot_cfnn(plt, res: dict):
-    rows = sorted(res["cfnn"], key=lambda r: r["m"])
-    m = [r["m"] for r in rows]
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    for key, label, style, colour in (("train_loss", "CFNN T_L", "o-", "C0"), ("val_loss", "CFNN V_L", "s-", "C1"),
-                                      ("pca_train_loss", "PCA T_L", "o--", "C0"),
-                                      ("pca_val_loss", "PCA V_L", "s--", "C1")):
-        ax.semilogy(m, [r[key] for r in rows], style, color=colour, mfc="none" if "pca" in key else colour,
-                    label=label)
-    ax.set_xticks(m)
-    ax.set(xlabel="m (reduced parameters)", ylabel="loss (data term of eq. 13)",
-           title=f"CFNN and PCA loss against m (l = {len(res['lpv']['params'])})")
-    if len(m) == 1:
-        ax.set_xlim(m[0] - 1, m[0] + 1)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    return fig
-
-
-def _plot_falsification(plt, res: dict):
-    errors = res["error_gain"]
-    s = res["sandwich"]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    for ax, pair in zip(axes, PAIRS):
-        if pair not in _pairs(errors):
-            ax.set_axis_off()
-            continue
-        for i, (m, entry) in enumerate(sorted(errors.items())):
-            e = entry[pair]
-            ax.plot(np.arange(1, len(e["agent_curve"]) + 1), e["agent_curve"], "-", color=f"C{i}",
-                    label=f"m = {m}, {e['agent']}")
-            if e.get("mc_curve"):
-                ax.plot(np.arange(1, len(e["mc_curve"]) + 1), e["mc_curve"], "--", color=f"C{i}",
-                        label=f"m = {m}, Monte Carlo")
-        ax.set(xlabel="simulations", ylabel="best ||delta y|| / ||d|| so far",
-               title=f"Delta_E, {pair} pair ({PAIR_TEXT[pair]})")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-    ax = axes[2]
-    ax.plot(np.arange(1, len(s["curve"]) + 1), s["curve"], "-k", label=s["agent"])
-    ax.set(xlabel="simulations", ylabel="best ||output|| / ||d|| so far",
-           title="nonlinear loop's gain (sandwich: lower bound)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
-def _plot_error_bounds(plt, res: dict):
-    errors = res["error_gain"]
-    ms = sorted(errors)
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    values = []
-    for pair, colour in zip(PAIRS, ("C0", "C1")):
-        if pair not in _pairs(errors):
-            continue
-        for key, style, who in (("agent_bound", "o-", "falsification"), ("mc_bound", "s--", "Monte Carlo")):
-            ys = [errors[m][pair].get(key) for m in ms]
-            if all(y is None for y in ys):
-                continue
-            values += ys
-            ax.plot(ms, [np.nan if y is None else y for y in ys], style, color=colour, mfc="none" if key ==
-                    "mc_bound" else colour, label=f"{pair} pair, {who}")
-    _integer_m(ax, ms)
-    if len(ms) == 1:
-        ax.set_xlim(ms[0] - 1, ms[0] + 1)
-    _log_if_wide(ax, values)
-    ax.set(ylabel="Delta_E bound (max ||delta y|| / ||d||)", title="Delta_E bound against m (Table II)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    return fig
-
-
-def _plot_gamma(plt, res: dict):
-    """Bars per chosen m: gamma with and without Delta_E; a line: the sandwich's lower bound."""
-    ms = sorted(res["error_gain"])
-    gain = res["sandwich"]["gain"]
-    series = [("gamma with Delta_E", [_iqc(res, m, "error") for m in ms], "C3"),
-              ("gamma without Delta_E", [_iqc(res, m, "nominal") for m in ms], "C0")]
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(ms) + 4), 4))
-    width = 0.38
-    x = np.arange(len(ms))
-    heights = [gain]
-    for j, (label, entries, colour) in enumerate(series):
-        ys = np.array([e["gamma"] if e["verified"] and e["gamma"] is not None else np.nan for e in entries])
-        heights += list(ys[np.isfinite(ys)])
-        pos = x + (j - 0.5) * width
-        ax.bar(pos, np.nan_to_num(ys), width, color=colour, label=label)
-        for p, y, e in zip(pos, ys, entries):
-            if np.isfinite(y):
-                ax.annotate(_g(y), (p, y), xytext=(0, 2), textcoords="offset points", ha="center",
-                            va="bottom", fontsize=7)
-            else:           # no bar: its status at the bottom of the axes (also on a log axis)
-                ax.annotate(e["status"], (p, 0.02), xycoords=("data", "axes fraction"), ha="center",
-                            va="bottom", fontsize=7, rotation=90, color=colour,
-                            bbox={"fc": "white", "ec": "none", "pad": 1})
-    ax.axhline(gain, color="k", ls="--", lw=1.2, label=f"falsified lower bound {_g(gain)} (sandwich)")
-    ax.set_xticks(x, [str(m) for m in ms])
-    ax.set_xlim(-0.7, len(ms) - 0.3)
-    ax.set_xlabel("m (0: linearised, l: full LPV)")
-    positive = [h for h in heights if h > 0]
-    if positive and max(positive) / min(positive) > 20:
-        ax.set_yscale("log")
-        ax.set_ylim(min(positive) / 3, max(positive) * 3)
-    else:
-        ax.set_ylim(0, 1.15 * max(heights))
-    ax.set(ylabel="l2 gain from d to the performance output",
-           title="IQC gamma (upper bound) and the falsified lower bound")
-    ax.grid(True, axis="y", which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return fig
-
-
-def _plot_coverage(plt, res: dict, unit: np.ndarray):
-    from matplotlib.colors import LogNorm
-    names = res["coverage"]["variables"]
-    # The scheduling parameters first (the coverage that matters for the LPV model).
-    first = [names.index(p) for p in res["lpv"]["params"] if p in names]
-    cols = first + [i for i in range(len(names)) if i not in first]
-    unit, names = unit[:, cols], [names[i] for i in cols]
-    k = min(unit.shape[1], 6)
-    bins = 15
-    counts = {(i, j): np.histogram2d(unit[:, j], unit[:, i], bins=bins, range=[[0, 1], [0, 1]])[0]
-              for i in range(k) for j in range(k) if i != j}
-    norm = LogNorm(1, max(2.0, max((c.max() for c in counts.values()), default=2.0)))
-    fig, axes = plt.subplots(k, k, figsize=(1.9 * k + 1.5, 1.9 * k), squeeze=False)
-    fig.subplots_adjust(top=0.93, wspace=0.2, hspace=0.12)
-    image = None
-    for i in range(k):
-        for j in range(k):
-            ax = axes[i][j]
-            if i == j:
-                ax.hist(unit[:, i], bins=20, range=(0, 1), color="C0")
-                ax.set_yticks([])
-            else:
-                empty = np.ma.masked_equal(counts[(i, j)].T, 0)     # empty cells white
-                image = ax.imshow(empty, origin="lower", extent=(0, 1, 0, 1), aspect="auto",
-                                  cmap="viridis", norm=norm)
-                ax.set_yticks([0, 0.5, 1], ["0", "0.5", "1"])
-            ax.set_xticks([0, 0.5, 1], ["0", "0.5", "1"])
-            ax.tick_params(labelsize=7)
-            if i < k - 1:
-                ax.set_xticklabels([])
-            else:
-                ax.set_xlabel(names[j], fontsize=8)
-            if j > 0 or i == j:
-                ax.set_yticklabels([])
-            if j == 0:
-                ax.set_ylabel(names[i] if i else f"{names[i]}\n(histogram)", fontsize=8)
-    if image is not None:
-        fig.colorbar(image, ax=axes, label="samples per cell (log scale; white: none)", shrink=0.8)
-    fig.suptitle(f"Selected coverage samples ({unit.shape[0]}) in the envelope H, each variable scaled to "
-                 "[0, 1] (0: lower bound, 1: upper bound); diagonal: histograms", fontsize=9, y=0.97)
-    return fig
 
 
 # ---------------------------------------------------------------------------------------- files
@@ -730,7 +501,7 @@ def write_report(res: dict, config: StudyConfig, out: str | Path, *, quick: bool
     out.mkdir(parents=True, exist_ok=True)
     found = findings(res)
     run = configuration(config, quick, config_file)
-    plots = _plots(res, out) if config.report.plots else []
+    plots = write_plots(res, out) if config.report.plots else []
     coverage = {k: v for k, v in res["coverage"].items() if k != "unit_samples"}
     payload = {**{k: v for k, v in res.items() if k != "coverage"}, "coverage": coverage,
                "configuration": run, "settings": asdict(config), "findings": found, "plots": plots}

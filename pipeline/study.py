@@ -35,7 +35,7 @@ from pipeline.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.config import StudyConfig
 from pipeline.child import Children, origin
 from pipeline.coverage_data import default_min_spread, increment_bound, select_runs, sltv_bounds
-from pipeline.report import _beta
+from pipeline.results import delta_e_bound
 
 log = logging.getLogger("lftgym.pipeline")
 
@@ -470,7 +470,7 @@ class Study:
             while pending or children:
                 for job in list(pending):
                     m, label = job
-                    beta = _beta(errors[m])            # the larger of the agent and MC bounds
+                    beta = delta_e_bound(errors[m])   # the larger of the agent and MC bounds
                     name = f"iqc-m{m}-{label}"
                     if label == "error":
                         if (m, "nominal") not in done:

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_config
-from pipeline.report import _beta, _plot_coverage, _plot_gamma, configuration, findings, write_report
+from pipeline.plots import plot_coverage, plot_gamma
+from pipeline.report import configuration, findings, write_report
+from pipeline.results import delta_e_bound
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -77,9 +79,9 @@ def results(ms=(0, 1, 2, 6)) -> dict:
 
 def test_beta_is_the_larger_bound_of_the_iqc_pair():
     entry = results()["error_gain"][1]
-    assert _beta(entry) == pytest.approx(0.275)        # Monte Carlo's 1.1 x 0.25, not the eom pair's
+    assert delta_e_bound(entry) == pytest.approx(0.275)        # Monte Carlo's 1.1 x 0.25, not the eom pair's
     entry["iqc"].pop("mc_bound")
-    assert _beta(entry) == 0.25
+    assert delta_e_bound(entry) == 0.25
 
 
 def test_findings_judge_ii_on_the_eom_pair_and_state_the_sandwich():
@@ -156,7 +158,7 @@ def test_configuration_is_inferred_and_lists_the_changed_settings():
 def test_gamma_plot_with_one_and_many_m(ms, gain, scale):
     res = results(ms)
     res["sandwich"]["gain"] = gain
-    fig = _plot_gamma(plt, res)
+    fig = plot_gamma(plt, res)
     ax = fig.axes[0]
     # one tick per m, labelled with the integer m; a log axis once the values span decades
     assert [t.get_text() for t in ax.get_xticklabels()] == [str(m) for m in ms]
@@ -168,7 +170,7 @@ def test_gamma_plot_with_one_and_many_m(ms, gain, scale):
 
 def test_coverage_plot_has_ticks_and_a_colour_bar():
     res = results()
-    fig = _plot_coverage(plt, res, np.asarray(res["coverage"]["unit_samples"]))
+    fig = plot_coverage(plt, res, np.asarray(res["coverage"]["unit_samples"]))
     grid, bar = fig.axes[:36], fig.axes[36:]
     assert len(bar) == 1 and "samples per cell" in bar[0].get_ylabel()
     assert list(grid[-1].get_xticks()) == [0, 0.5, 1] and grid[-1].get_xlabel() == "psi"
