@@ -1,9 +1,18 @@
 """A function run in a forked child process and polled without blocking (the study's side-by-side
 stages: falsification searches and IQC analyses), and where in the project an exception arose.
+
+Children run side by side on the machine's cores, so each uses one BLAS thread unless the user
+chose a number (``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` set). On the project's 2-core
+machine, two children each solving 4 IPM iterations of ``benchmarks/bench_iqc.py``'s case took
+4.3 and 4.6 s with one thread each, 20.6 and 21.1 s with two. ``python -m pipeline`` sets one
+thread before numpy loads (:mod:`pipeline.threads`); a study started from Python gets the same
+in its children this way.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -21,8 +30,16 @@ def origin(exc: BaseException) -> str:
     return where
 
 
+def _blas_threads():
+    """One BLAS thread for the body of a child, unless the user chose (a context manager)."""
+    if os.environ.get("OPENBLAS_NUM_THREADS") or os.environ.get("OMP_NUM_THREADS"):
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _child(fn, queue, parent: int) -> None:
-    import os
     import threading
 
     def watchdog() -> None:           # end with the parent, also when it is killed without cleanup
@@ -32,7 +49,8 @@ def _child(fn, queue, parent: int) -> None:
 
     threading.Thread(target=watchdog, daemon=True).start()
     try:
-        queue.put(("ok", fn()))
+        with _blas_threads():
+            queue.put(("ok", fn()))
     except BaseException as exc:  # noqa: BLE001 - handed to the parent, which re-raises
         queue.put(("error", f"{type(exc).__name__} in {origin(exc)}: {exc}"))
 
@@ -42,7 +60,6 @@ class Child:
 
     def __init__(self, fn: Callable[[], dict]) -> None:
         import multiprocessing as mp
-        import os
         ctx = mp.get_context("fork")
         self.queue = ctx.Queue()
         self.proc = ctx.Process(target=_child, args=(fn, self.queue, os.getpid()), daemon=True)

@@ -407,8 +407,8 @@ class Study:
     def _parallel_stages(self, stages: dict[str, tuple], workers: int) -> dict[str, Any]:
         """Independent stages ``name -> (settings, compute, inputs)``, up to ``workers`` at once.
 
-        Cached stages are read; the others run in forked child processes (with the parent's BLAS
-        threads: ``python -m pipeline`` sets one) and are stored as they end. A failure stops the
+        Cached stages are read; the others run in forked child processes (one BLAS thread each
+        unless the user set one, see :mod:`pipeline.child`) and are stored as they end. A failure stops the
         others and raises :class:`StageError` (the stages stored so far are kept). Returns
         ``name -> value``.
         """

@@ -1,0 +1,47 @@
+"""The study's child processes (pipeline.child): results, failures, time limits, BLAS threads."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np  # noqa: F401  (loads OpenBLAS, whose threads the children limit)
+from threadpoolctl import threadpool_info, threadpool_limits
+
+from pipeline.child import Children
+
+
+def _blas_threads() -> int:
+    """The most threads of any loaded BLAS (some wheels bring a single-threaded OpenBLAS too)."""
+    return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+
+
+def _run(*jobs, workers: int = 2, time_limit: float | None = None) -> dict:
+    out = {}
+    with Children(workers, time_limit) as children:
+        pending = list(jobs)
+        while pending or children:
+            while pending and children.free():
+                tag, fn = pending.pop(0)
+                children.start(tag, fn)
+            for tag, result, _ in children.ended():
+                out[tag] = result
+    return out
+
+
+def test_children_return_results_failures_and_stop_at_the_time_limit():
+    out = _run(("ok", lambda: 41 + 1), ("bad", lambda: 1 / 0), ("slow", lambda: time.sleep(30)),
+               workers=2, time_limit=2.0)
+    assert out["ok"] == ("ok", 42)
+    assert out["bad"][0] == "error" and out["bad"][1].startswith("ZeroDivisionError")
+    assert out["slow"] is None                               # stopped at the limit
+
+
+def test_children_use_one_blas_thread_unless_the_user_chose(monkeypatch):
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with threadpool_limits(limits=2, user_api="blas"):
+        assert _blas_threads() == 2
+        assert _run(("child", _blas_threads))["child"] == ("ok", 1)
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")     # the user's choice is kept
+        assert _run(("child", _blas_threads))["child"] == ("ok", 2)
+        assert _blas_threads() == 2                          # the parent is not changed
