@@ -52,37 +52,34 @@ def _one_error_line(err: str, *words: str) -> None:
         assert word in lines[0], lines[0]
 
 
-@pytest.mark.parametrize("command", ["flight", "benchmark", "train", "cfnn", "pipeline"])
+COMMANDS = ["flight", "benchmark", "train", "cfnn", "pipeline"]
+
+
+def _command(command: str, out, work, monkeypatch):
+    """The entry point and arguments of ``command`` writing to ``out``, with every command's work
+    function replaced by ``work``."""
+    monkeypatch.setattr(flight, "run_flight", work)
+    monkeypatch.setattr(benchmark, "run_problem", work)
+    monkeypatch.setattr("agents.rl.RLAgent.run", work)
+    monkeypatch.setattr("pipeline.cfnn.study.uas_case", work)
+    monkeypatch.setattr("pipeline.study.Study.run", work)
+    return {"flight": (flight.main, ["--out", str(out)]),
+            "benchmark": (benchmark.main, ["--quick", "--out", str(out)]),
+            "train": (train.main, ["--episodes", "2", "--out", str(out)]),
+            "cfnn": (cfnn_cli.main, ["--quick", "--out", str(out / "rows.json")]),
+            "pipeline": (study_cli.main, ["--quick", "--system", "pendulum", "--out", str(out)])}[command]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
 def test_unwritable_out_fails_before_computing(command, blocked, monkeypatch, capsys):
-    monkeypatch.setattr(flight, "run_flight", _never)
-    monkeypatch.setattr(benchmark, "run_problem", _never)
-    monkeypatch.setattr("agents.rl.RLAgent.run", _never)
-    monkeypatch.setattr("pipeline.cfnn.study.uas_case", _never)
-    monkeypatch.setattr("pipeline.study.Study.run", _never)
-    argv = {"flight": (flight.main, ["--out", str(blocked)]),
-            "benchmark": (benchmark.main, ["--quick", "--out", str(blocked)]),
-            "train": (train.main, ["--episodes", "2", "--out", str(blocked)]),
-            "cfnn": (cfnn_cli.main, ["--quick", "--out", str(blocked / "rows.json")]),
-            "pipeline": (study_cli.main, ["--quick", "--system", "pendulum", "--out", str(blocked)])}
-    main, args = argv[command]
+    main, args = _command(command, blocked, _never, monkeypatch)
     assert main(args) == 2
     _one_error_line(capsys.readouterr().err, "cannot write", str(blocked.parent))
 
 
-@pytest.mark.parametrize("command", ["flight", "benchmark", "train", "cfnn", "pipeline"])
+@pytest.mark.parametrize("command", COMMANDS)
 def test_ctrl_c_ends_with_one_line_saying_what_was_saved(command, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(flight, "run_flight", _interrupt)
-    monkeypatch.setattr(benchmark, "run_problem", _interrupt)
-    monkeypatch.setattr("agents.rl.RLAgent.run", _interrupt)
-    monkeypatch.setattr("pipeline.cfnn.study.uas_case", _interrupt)
-    monkeypatch.setattr("pipeline.study.Study.run", _interrupt)
-    out = tmp_path / "out"
-    argv = {"flight": (flight.main, ["--out", str(out)]),
-            "benchmark": (benchmark.main, ["--quick", "--out", str(out)]),
-            "train": (train.main, ["--episodes", "2", "--out", str(out)]),
-            "cfnn": (cfnn_cli.main, ["--quick", "--out", str(out / "rows.json")]),
-            "pipeline": (study_cli.main, ["--quick", "--system", "pendulum", "--out", str(out)])}
-    main, args = argv[command]
+    main, args = _command(command, tmp_path / "out", _interrupt, monkeypatch)
     assert main(args) == 130
     err = capsys.readouterr().err
     last = [line for line in err.splitlines() if line.strip()][-1]
