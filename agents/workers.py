@@ -108,7 +108,7 @@ def _failure(index: int, exitcode: int | None, out: Path) -> str:
 def run_workers(args: argparse.Namespace) -> int:
     """Open the storage, run the workers, print their summary; 1 if a worker failed, else 0."""
     from agents.base import FalsificationResult
-    from agents.cmaes import islands, open_storage, stored_evaluations, study_trials
+    from agents.cmaes import islands, open_storage, stored_evaluations
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -134,8 +134,8 @@ def run_workers(args: argparse.Namespace) -> int:
             failed += 1
             print(f"worker {i} failed: {_failure(i, p.exitcode, out)}")
     n_islands = len(islands(storage, args.study))
-    n_trials = len(study_trials(storage, args.study))
     stored = stored_evaluations(storage, args.study)
+    n_trials = len({(e.island, e.run, e.trial) for e in stored})  # every trial holds a batch
     best = max((e.value for e in stored), default=float("nan"))
     done = f"{args.workers - failed} of {args.workers} workers" if failed else "these workers"
     print(f"study {args.study}: {n_islands} island{'s' * (n_islands != 1)}, {n_trials} trials "
