@@ -28,201 +28,34 @@ on one study restart together.
 Study-runs are named ``NAME`` (run 0) and ``NAME:ipopK`` (restart K) in one Optuna storage: in memory
 by default; ``sqlite:///file.db`` or ``journal:///path/file.log`` (a journal file) to persist and
 resume; an RDB URL (``postgresql://...``) shared by worker processes on several machines (see
-``python -m agents.workers``). The process that creates a study-run stores its settings (the user
+``python -m agents.workers``; :func:`agents.storage.open_storage` opens them). The process that creates a study-run stores its settings (the user
 attribute ``cmaes``) and evaluates its start point (``generation`` -1) first; the others join it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
-import json
 import math
-import os
 import re
-import sys
 import time
-from collections.abc import Callable, Iterator
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import optuna
-from optuna.storages.journal import JournalFileBackend
 from optuna.study import StudyDirection
 from optuna.trial import TrialState, create_trial
 
 from agents.base import Agent, CountingEvaluator, check_int
+from agents.storage import open_storage, retry
 from lftgym.errors import ConfigError
 
-__all__ = ["CmaEs", "StoredEvaluation", "island_name", "islands", "latest_run", "open_storage",
-           "run_name", "stored_evaluations", "study_trials"]
+__all__ = ["CmaEs", "StoredEvaluation", "island_name", "islands", "latest_run", "run_name",
+           "stored_evaluations", "study_trials"]
 
 _ATTR_WAIT_S = 30.0
-_RETRY_S = 60.0  # how long a worker waits for a database that went away
-_CREATE_TRIES = 3  # tries to open an RDB storage (the first may lose a race to create its tables)
 _START = -1  # the generation label of a study-run's start point
 _SETTINGS = "cmaes"  # study user attribute: the settings that define a run's CMA-ES state
 _BATCHES = "batches"  # trial user attribute: its batches (generation, parameters, objectives)
-
-
-@contextlib.contextmanager
-def _flock(path: str) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``path`` (created if missing) for the ``with`` block.
-
-    Optuna's journal locks are lock *files*, which a killed holder leaves behind: the other
-    workers then wait out a 30 s grace period. The kernel releases a ``flock`` when its holder dies.
-    """
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)  # closing the last descriptor releases the lock
-
-
-class _JournalFile(JournalFileBackend):
-    """Optuna's journal file, written under :func:`_flock`, that survives a torn last line.
-
-    A writer killed in the middle of a write leaves a last line without its newline. Optuna's
-    reader skips such a line while it is the last one, but the next write would be glued to it
-    and the file would no longer parse; so each write first cuts a torn tail off (under the lock,
-    where no other writer can be half-way through a line).
-    """
-
-    def __init__(self, path: str) -> None:
-        super().__init__(path)
-        self._file = path
-
-    def append_logs(self, logs: list[dict[str, Any]]) -> None:
-        """Append ``logs`` after removing a torn last line, if any."""
-        data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs) + "\n").encode()
-        with _flock(self._file + ".flock"), open(self._file, "rb+") as f:
-            end = f.seek(0, os.SEEK_END)
-            if end:
-                f.seek(end - 1)
-                if f.read(1) != b"\n":
-                    f.truncate(_last_line_end(f, end))
-            f.seek(0, os.SEEK_END)
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-
-
-def _last_line_end(f, end: int, chunk: int = 1 << 16) -> int:
-    """Offset just after the last newline of the binary file ``f`` of size ``end`` (0 if none)."""
-    pos = end
-    while pos > 0:
-        start = max(0, pos - chunk)
-        f.seek(start)
-        i = f.read(pos - start).rfind(b"\n")
-        if i >= 0:
-            return start + i + 1
-        pos = start
-    return 0
-
-
-def open_storage(url):
-    """An Optuna storage from a URL: ``None`` (in memory), ``journal:PATH``, or an RDB URL.
-
-    ``journal:///abs/path.log`` and ``journal:rel/path.log`` give a journal-file storage (Optuna's
-    ``JournalStorage`` on its file backend, with a lock that a killed worker cannot leave held and
-    a repair of a torn last line); ``sqlite:///...``, ``postgresql://...`` and other SQLAlchemy URLs
-    give an ``RDBStorage`` (behind Optuna's trial cache), whose tables are created on first use.
-    A storage object is returned as it is (an ``RDBStorage`` behind the cache).
-
-    Raises
-    ------
-    ConfigError
-        For a URL that cannot be parsed, a missing database driver, or a database that cannot be
-        reached; the message names the URL without its password.
-    """
-    if url is None:
-        return optuna.storages.InMemoryStorage()
-    if not isinstance(url, str):
-        return optuna.storages.get_storage(url)  # an RDBStorage gets Optuna's cache, as below
-    if url.startswith("journal:"):
-        path = url[len("journal:"):]
-        path = path[2:] if path.startswith("///") else path
-        if not path:
-            raise ConfigError("a journal storage URL needs a file: journal:///path/to/study.log")
-        folder = os.path.dirname(os.path.abspath(path))
-        if not os.path.isdir(folder):
-            raise ConfigError(f"the folder of journal file {path} does not exist; create it first")
-        return optuna.storages.JournalStorage(_JournalFile(path))
-    if "://" in url:
-        # Optuna's cache over an RDB storage (what optuna.create_study puts there too): a read
-        # fetches only the trials that are new, and a trial this process wrote is known to it
-        return optuna.storages.get_storage(_open_rdb(url))
-    raise ConfigError(f"unknown storage URL {url!r}; use journal:///path.log, sqlite:///path.db or "
-                      "an RDB URL such as postgresql://user@host/db")
-
-
-def _open_rdb(url: str):
-    """``RDBStorage(url)`` with its failures turned into one-line :class:`ConfigError` messages."""
-    from sqlalchemy import exc as sa_exc
-    from sqlalchemy.engine import make_url
-
-    try:
-        shown = make_url(url).render_as_string(hide_password=True)
-    except (sa_exc.ArgumentError, ValueError):
-        raise ConfigError(f"cannot parse storage URL {url.split('@')[-1]!r}; write it as "
-                          "dialect://user:password@host:port/database") from None
-    for attempt in range(_CREATE_TRIES):
-        try:
-            return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
-        except sa_exc.NoSuchModuleError:
-            raise ConfigError(f"storage URL {shown}: unknown database kind; use sqlite:///path.db "
-                              "or postgresql://user@host/db") from None
-        except ImportError as exc:
-            cause = exc.__cause__ or exc
-            hint = " (pip install 'lftgym[postgres]')" if shown.startswith("postgresql") else ""
-            raise ConfigError(f"storage URL {shown}: its database driver is missing: {cause}{hint}"
-                              ) from None
-        except (sa_exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as exc:
-            # two processes (on two machines, say) that create the tables of a new database at
-            # once: one of them fails ("already exists", a duplicate key); the tables are there
-            # on the next try
-            error = getattr(exc, "orig", None) or exc.__cause__ or exc
-            if attempt + 1 < _CREATE_TRIES:
-                time.sleep(0.5)
-    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
-    raise ConfigError(f"cannot open storage {shown}: {first}")
-
-
-def _retry(op: Callable[[], Any], wait_s: float = _RETRY_S) -> Any:
-    """``op()``, tried again for up to ``wait_s`` seconds while the database cannot be reached.
-
-    A database server that restarts (or a network that drops, or a SQLite file locked too long)
-    fails the operations in flight with an ``OperationalError`` (Optuna wraps those of a commit in
-    a ``StorageInternalError``); the connection pool replaces its dead connections
-    (``pool_pre_ping``), so the worker waits and goes on instead of dying. A commit whose answer
-    was lost with its connection is written again: the one case where a batch can be stored twice.
-    """
-    deadline = time.monotonic() + wait_s
-    pause = 0.1
-    while True:
-        try:
-            return op()
-        except Exception as exc:
-            if not _connection_lost(exc) or time.monotonic() + pause > deadline:
-                raise
-            time.sleep(pause)
-            pause = min(2 * pause, 2.0)
-
-
-def _connection_lost(exc: Exception) -> bool:
-    """Whether ``exc`` says that the database connection was lost (or its session still holds the
-    transaction that the loss broke)."""
-    if "sqlalchemy" not in sys.modules:  # no RDB storage in this process (and 0.2 s not to import)
-        return False
-    from sqlalchemy.exc import OperationalError, PendingRollbackError
-
-    if not isinstance(exc, (OperationalError, optuna.exceptions.StorageInternalError)):
-        return False
-    causes = [exc]
-    while len(causes) < 10 and (causes[-1].__cause__ or causes[-1].__context__):
-        causes.append(causes[-1].__cause__ or causes[-1].__context__)
-    return any(isinstance(c, (OperationalError, PendingRollbackError)) for c in causes)
 
 
 def run_name(study_name: str, k: int) -> str:
@@ -400,11 +233,11 @@ class _Run:
         batches, self.unsaved = self.unsaved, []
         trial = create_trial(value=max(v for b in batches for v in b["values"]),
                              user_attrs={_BATCHES: batches})
-        trial_id = _retry(lambda: self.storage.create_new_trial(self.study_id, trial))
+        trial_id = retry(lambda: self.storage.create_new_trial(self.study_id, trial))
         # trial numbers are dense and follow commit order: a trial numbered n_seen has no unread
         # predecessor (Optuna's RDB cache and the in-memory storage know the number of the trial
         # they wrote; the journal reads its file's new lines)
-        number = _retry(lambda: self.storage.get_trial_number_from_id(trial_id))
+        number = retry(lambda: self.storage.get_trial_number_from_id(trial_id))
         if number == self.n_seen:
             self.n_seen += 1
             if self.write_interval_s == 0:
@@ -504,7 +337,7 @@ class CmaEs(Agent):
         try:
             study_id = storage.create_new_study([StudyDirection.MAXIMIZE], name)
         except optuna.exceptions.DuplicatedStudyError:
-            study_id = _retry(lambda: storage.get_study_id_from_name(name))
+            study_id = retry(lambda: storage.get_study_id_from_name(name))
             settings = self._wait_settings(storage, study_id, name)
             created = False
         else:
@@ -515,7 +348,7 @@ class CmaEs(Agent):
             settings = {"param_dim": dim, "popsize": self._popsize(dim, k),
                         "sigma0": self.sigma0 or 1.0 / 6.0, "separable": self.separable,
                         "x0": [float(v) for v in x0]}
-            _retry(lambda: storage.set_study_user_attr(study_id, _SETTINGS, settings))
+            retry(lambda: storage.set_study_user_attr(study_id, _SETTINGS, settings))
             created = True
         if settings["param_dim"] != dim:
             raise ConfigError(f"study {name!r} searches {settings['param_dim']} parameters but the "
@@ -536,7 +369,7 @@ class CmaEs(Agent):
         """The run's settings; the worker that created the run may still be writing them."""
         deadline = time.monotonic() + _ATTR_WAIT_S
         while True:
-            settings = _retry(lambda: storage.get_study_user_attrs(study_id)).get(_SETTINGS)
+            settings = retry(lambda: storage.get_study_user_attrs(study_id)).get(_SETTINGS)
             if settings is not None:
                 return settings
             if time.monotonic() > deadline:
@@ -564,7 +397,7 @@ class CmaEs(Agent):
         ``run.converged`` when the run should restart.
         """
         if read:
-            _retry(run.read)
+            retry(run.read)
         opt = run.optimizer
         while not run.converged and len(run.pending.get(opt.generation, ())) >= run.popsize:
             told = run.pending.pop(opt.generation)[: run.popsize]
@@ -586,8 +419,8 @@ class CmaEs(Agent):
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         dim = evaluator.param_dim
         storage = open_storage(self.storage)
-        k = _retry(lambda: latest_run(storage, self.study_name))
-        resumed = _retry(lambda: len(_stored(storage, self.study_name, k)))  # none to read if new
+        k = retry(lambda: latest_run(storage, self.study_name))
+        resumed = retry(lambda: len(_stored(storage, self.study_name, k)))  # none to read if new
         k = max(k, 0)
         if resumed and seed is not None:  # new restart points and samples, not the first run's again
             seed = _sub_seed(seed, resumed)

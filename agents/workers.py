@@ -108,7 +108,8 @@ def _failure(index: int, exitcode: int | None, out: Path) -> str:
 def run_workers(args: argparse.Namespace) -> int:
     """Open the storage, run the workers, print their summary; 1 if a worker failed, else 0."""
     from agents.base import FalsificationResult
-    from agents.cmaes import islands, open_storage, stored_evaluations
+    from agents.cmaes import islands, stored_evaluations
+    from agents.storage import open_storage
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -53,7 +53,8 @@ def _search_worker(url: str, study: str, env: str, budget: int, index: int, pops
     import cmaes  # noqa: F401  (imported by the first study-run otherwise: process start-up)
 
     import agents
-    from agents.cmaes import island_name, open_storage
+    from agents.cmaes import island_name
+    from agents.storage import open_storage
     from agents.problems import make_env
 
     e = make_env(env)
@@ -68,7 +69,7 @@ def _search_worker(url: str, study: str, env: str, budget: int, index: int, pops
 def two_worker_search(url: str, args, study: str, interval: float) -> float:
     """Seconds from the common start to the last of two workers' end (``budget / 2`` each, write
     interval ``interval``)."""
-    from agents.cmaes import open_storage
+    from agents.storage import open_storage
 
     open_storage(url)  # the tables, once, as `lftgym workers` does
     ctx = mp.get_context("spawn")
@@ -112,7 +113,8 @@ def one_process(url, args, env, study: str) -> tuple[float, float, float]:
     overhead (wall time less simulation time) in milliseconds per simulation and per stored trial
     (one per batch)."""
     import agents
-    from agents.cmaes import open_storage, study_trials
+    from agents.cmaes import study_trials
+    from agents.storage import open_storage
 
     storage = open_storage(url)
     agent = agents.make("cmaes", storage=storage, study_name=study, popsize=args.popsize)

@@ -14,8 +14,9 @@ from test_agents_doubles import QuadraticEnv
 
 import agents
 from agents.base import FalsificationResult
-from agents.cmaes import (island_name, islands, latest_run, open_storage, run_name,
-                          stored_evaluations, study_trials)
+from agents.cmaes import (island_name, islands, latest_run, run_name, stored_evaluations,
+                          study_trials)
+from agents.storage import open_storage
 from lftgym.errors import ConfigError
 
 TESTS = Path(__file__).resolve().parent

@@ -18,8 +18,9 @@ from test_agents_doubles import QuadraticEnv
 import agents
 from agents import workers
 from agents.base import FalsificationResult
-from agents.cmaes import (island_name, islands, latest_run, open_storage, run_name,
-                          stored_evaluations, study_trials)
+from agents.cmaes import (island_name, islands, latest_run, run_name, stored_evaluations,
+                          study_trials)
+from agents.storage import open_storage
 
 TESTS = Path(__file__).resolve().parent
 SLOW_S = 0.03  # seconds per evaluate() of the slow env: long enough to kill a worker mid-run
@@ -187,7 +188,7 @@ def test_torn_last_journal_line_is_cut_by_the_next_write(tmp_path):
 def test_journal_lock_of_a_killed_writer_is_not_waited_for(tmp_path):
     path = tmp_path / "s.log"
     holder = subprocess.Popen(
-        [sys.executable, "-c", ("import time; from agents.cmaes import _flock\n"
+        [sys.executable, "-c", ("import time; from agents.storage import _flock\n"
                                 f"with _flock({str(path) + '.flock'!r}):\n"
                                 "    print('held', flush=True); time.sleep(600)")],
         stdout=subprocess.PIPE, text=True, env=_env(), cwd=TESTS.parent)
