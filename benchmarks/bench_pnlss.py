@@ -12,9 +12,9 @@ import argparse
 import os
 import time
 
-from pipeline.threads import single_threaded_blas
+from pipeline.study.threads import single_threaded_blas
 
-single_threaded_blas(openmp=True)  # before numpy loads: small dense matrices (pipeline.threads)
+single_threaded_blas(openmp=True)  # before numpy loads: small dense matrices (pipeline.study.threads)
 
 from lftgym.systems.uas import eom, trim
 from lftgym.systems.uas.envelope import default_envelope

@@ -40,7 +40,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.threads import single_threaded_blas
+from pipeline.study.threads import single_threaded_blas
 
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 KINDS = ("memory", "journal", "sqlite", "postgresql")

@@ -71,7 +71,7 @@ def default_min_spread(uniform_spread: float, fraction: float) -> float:
     Parameters
     ----------
     uniform_spread : float
-        ``V_H``, e.g. :attr:`pipeline.cases.CoverageData.uniform_spread`.
+        ``V_H``, e.g. :attr:`pipeline.study.cases.CoverageData.uniform_spread`.
     fraction : float
         Linear size of the central box, a fraction of H in [0, 1].
     """
@@ -200,7 +200,7 @@ def increment_bound(runs, steps, of_z) -> np.ndarray:
     runs : list of arrays (n_i, n + nu)
         ``z_bar`` samples of each run, in time order.
     steps : list of int arrays (n_i,)
-        Each sample's simulation step (:attr:`pipeline.cases.CoverageData.steps`).
+        Each sample's simulation step (:attr:`pipeline.study.cases.CoverageData.steps`).
     of_z : callable
         ``z_bar (N, n + nu) -> values (N, k)``.
     """

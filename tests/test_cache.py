@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from test_pipeline import TINY, two_masses
 
-import pipeline.cache
+import pipeline.study.cache
 from lftgym.errors import ConfigError, LftgymError
-from pipeline.cache import CacheWriteError, StageCache, content_digest, stage_key
+from pipeline.study.cache import CacheWriteError, StageCache, content_digest, stage_key
 from pipeline.cfnn import CFNN
-from pipeline.config import load_config
-from pipeline.study import StageError, Study
+from pipeline.study.config import load_config
+from pipeline.study.study import StageError, Study
 
 
 def test_key_depends_on_settings_and_inputs_only():
@@ -140,7 +140,7 @@ def make_read_only(folder, monkeypatch) -> None:
                 raise PermissionError(errno.EACCES, "Permission denied", str(dir))
             return real(*args, dir=dir, **kwargs)
 
-        monkeypatch.setattr(pipeline.cache.tempfile, "mkstemp", mkstemp)
+        monkeypatch.setattr(pipeline.study.cache.tempfile, "mkstemp", mkstemp)
 
 
 def test_write_failure_says_what_is_kept_and_how_to_resume(tmp_path, monkeypatch):

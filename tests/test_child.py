@@ -1,4 +1,4 @@
-"""The study's child processes (pipeline.child): results, failures, time limits, BLAS threads."""
+"""The study's child processes (pipeline.study.child): results, failures, time limits, BLAS threads."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import time
 import numpy as np  # noqa: F401  (loads OpenBLAS, whose threads the children limit)
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from pipeline.child import Children
+from pipeline.study.child import Children
 
 
 def _blas_threads() -> int:

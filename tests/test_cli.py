@@ -17,9 +17,9 @@ import pytest
 
 from agents import benchmark, train
 from lftgym.systems.uas import flight
-from pipeline import __main__ as study_cli
+from pipeline.study import command as study_cli
 from pipeline.cfnn import __main__ as cfnn_cli
-from pipeline.config import load_config
+from pipeline.study.config import load_config
 
 trim = importlib.import_module("lftgym.systems.uas.trim")   # the package exports the function trim
 
@@ -62,7 +62,7 @@ def _command(command: str, out, work, monkeypatch):
     monkeypatch.setattr(benchmark, "run_problem", work)
     monkeypatch.setattr("agents.rl.RLAgent.run", work)
     monkeypatch.setattr("pipeline.cfnn.study.uas_case", work)
-    monkeypatch.setattr("pipeline.study.Study.run", work)
+    monkeypatch.setattr("pipeline.study.study.Study.run", work)
     return {"flight": (flight.main, ["--out", str(out)]),
             "benchmark": (benchmark.main, ["--quick", "--out", str(out)]),
             "train": (train.main, ["--episodes", "2", "--out", str(out)]),
@@ -117,7 +117,7 @@ def test_cfnn_m_out_of_range_fails_before_the_flights(tmp_path, monkeypatch, cap
     ("[system]\nairspeed = 5.0\n", ("no trim",)),
 ])
 def test_settings_out_of_range_are_rejected_before_the_first_stage(toml, words, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("pipeline.study.Study.run", _never)
+    monkeypatch.setattr("pipeline.study.study.Study.run", _never)
     config = tmp_path / "bad.toml"
     config.write_text(toml)
     out = tmp_path / "out"

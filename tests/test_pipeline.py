@@ -16,11 +16,11 @@ from lftgym.errors import ConfigError
 from lftgym.linearize import linearize
 from lftgym.system import NonlinearSystem
 from lftgym.systems.small import SmallSystem
-from pipeline.__main__ import main
-from pipeline.config import load_config
+from pipeline.study.command import main
+from pipeline.study.config import load_config
 from pipeline.iqc.hinf import hinf_norm
-from pipeline.report import write_report
-from pipeline.study import Study
+from pipeline.study.report import write_report
+from pipeline.study.study import Study
 
 TINY = {"pnlss": {"samples": 200},
         "coverage": {"budget": 12, "database": 12, "n_segments": 2, "segment_steps": 20},
@@ -217,7 +217,7 @@ def test_error_gain_settings_are_checked_before_any_stage(overrides, message):
 
 def test_uas_error_env_segments_and_channels():
     """The default UAS error env: 60 s in 12 segments of 5 s, every channel of d, boxes from H's edge."""
-    from pipeline.cases import make_case
+    from pipeline.study.cases import make_case
     case = make_case(load_config())
     env = case.gain_env(load_config().error_gain)
     assert (env.n_segments, env.segment_steps, env.horizon * case.dt) == (12, 250, pytest.approx(60.0))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from lftgym.errors import ConfigError
-from pipeline.cases import CoverageData
+from pipeline.study.cases import CoverageData
 from pipeline.coverage_data import increment_bound, sltv_bounds
 
 

@@ -1,4 +1,4 @@
-"""The report for a reader (pipeline.report) on results of the study's shape, made up here.
+"""The report for a reader (pipeline.study.report) on results of the study's shape, made up here.
 
 The fixture has the shape of ``Study.run``'s results: two error pairs per m (``eom``, ``iqc``)
 with counts of invalid runs, the sandwich, IQC entries verified, not analysed and timed out.
@@ -13,10 +13,10 @@ import matplotlib
 import numpy as np
 import pytest
 
-from pipeline.config import load_config
-from pipeline.plots import plot_coverage, plot_gamma
-from pipeline.report import configuration, findings, write_report
-from pipeline.results import delta_e_bound
+from pipeline.study.config import load_config
+from pipeline.study.plots import plot_coverage, plot_gamma
+from pipeline.study.report import configuration, findings, write_report
+from pipeline.study.results import delta_e_bound
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

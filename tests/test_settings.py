@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from lftgym.errors import ConfigError
-from pipeline.settings import from_mapping, load, merge, to_toml
+from pipeline.study.settings import from_mapping, load, merge, to_toml
 
 
 @dataclass(frozen=True)

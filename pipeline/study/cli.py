@@ -10,13 +10,13 @@ import argparse
 import importlib
 import sys
 
-from pipeline.threads import single_threaded_blas
+from pipeline.study.threads import single_threaded_blas
 
 COMMANDS = {
     "trim": ("lftgym.systems.uas.trim", "print the trim of the UAS at an airspeed and flight-path angle"),
     "flight": ("lftgym.systems.uas.flight", "fly the 60 s case-study flight and save its plot"),
-    "run": ("pipeline.__main__", "run the whole case study end to end and write its report"),
-    "lpv": ("pipeline.lpv_study", "PNLSS -> LPV -> LFT on the UAS EOM or a small system"),
+    "run": ("pipeline.study.command", "run the whole case study end to end and write its report"),
+    "lpv": ("pipeline.study.lpv_study", "PNLSS -> LPV -> LFT on the UAS EOM or a small system"),
     "cfnn": ("pipeline.cfnn.__main__", "the CFNN parameter-reduction study (Table I)"),
     "train": ("agents.train", "train an RL falsification agent"),
     "benchmark": ("agents.benchmark", "benchmark the falsification agents"),
@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    single_threaded_blas()  # before numpy loads (pipeline.threads)
+    single_threaded_blas()  # before numpy loads (pipeline.study.threads)
     module = importlib.import_module(COMMANDS[args.command][0])
     return int(module.main(argv[1:]) or 0)
 

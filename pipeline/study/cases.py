@@ -35,7 +35,7 @@ from lftgym.linearize import linearize
 from lftgym.polylpv import PolyLPV
 from lftgym.system import NonlinearSystem
 from lftgym.systems.small import SmallSystem
-from pipeline.config import CoverageConfig, EnvelopeConfig, ErrorGainConfig, StudyConfig
+from pipeline.study.config import CoverageConfig, EnvelopeConfig, ErrorGainConfig, StudyConfig
 from pipeline.interconnect import feedback
 
 #: ``model`` of an error environment: "linear" (m = 0) or a PolyLPV with its scheduling map

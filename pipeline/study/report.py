@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 
 from agents.base import jsonable
-from pipeline.config import StudyConfig, load_config
-from pipeline.plots import write_plots
-from pipeline.results import bound, iqc_entry, pairs_of, sig4
+from pipeline.study.config import StudyConfig, load_config
+from pipeline.study.plots import write_plots
+from pipeline.study.results import bound, iqc_entry, pairs_of, sig4
 
 #: relative tolerance of the comparisons in the findings (solver accuracy)
 RTOL = 1e-6
@@ -482,7 +482,7 @@ def write_report(res: dict, config: StudyConfig, out: str | Path, *, quick: bool
     Parameters
     ----------
     res : dict
-        The results of :meth:`pipeline.study.Study.run`.
+        The results of :meth:`pipeline.study.study.Study.run`.
     config : StudyConfig
         The settings of the run (stored in the JSON; the header names the configuration).
     out : path

@@ -1,4 +1,4 @@
-"""Command ``python -m pipeline.lpv_study``: PNLSS -> LPV -> LFT on the UAS EOM or a small system.
+"""Command ``python -m pipeline.study.lpv_study``: PNLSS -> LPV -> LFT on the UAS EOM or a small system.
 
 Prints the per-equation library sizes, non-zeros and held-out errors, the scheduling
 parameters rho, the Delta block sizes r_i with their total and the naive size, and the time of
@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from pipeline.threads import single_threaded_blas
+from pipeline.study.threads import single_threaded_blas
 
-single_threaded_blas(openmp=True)  # before numpy loads: small dense matrices (pipeline.threads)
+single_threaded_blas(openmp=True)  # before numpy loads: small dense matrices (pipeline.study.threads)
 
 from lftgym.systems import small
 from lftgym.systems.uas import eom, trim

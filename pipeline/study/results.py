@@ -1,4 +1,4 @@
-"""Reading a study's results (the dict of :meth:`pipeline.study.Study.run`): its error pairs, their
+"""Reading a study's results (the dict of :meth:`pipeline.study.study.Study.run`): its error pairs, their
 Delta_E bounds and the IQC entries, and the number format the report and the plots share.
 """
 

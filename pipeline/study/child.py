@@ -5,7 +5,7 @@ Children run side by side on the machine's cores, so each uses one BLAS thread u
 chose a number (``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` set). On the project's 2-core
 machine, two children each solving 4 IPM iterations of ``benchmarks/bench_iqc.py``'s case took
 4.3 and 4.6 s with one thread each, 20.6 and 21.1 s with two. ``python -m pipeline`` sets one
-thread before numpy loads (:mod:`pipeline.threads`); a study started from Python gets the same
+thread before numpy loads (:mod:`pipeline.study.threads`); a study started from Python gets the same
 in its children this way.
 """
 

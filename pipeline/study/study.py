@@ -1,4 +1,4 @@
-"""The stages of the case study, each cached on disk (:class:`pipeline.cache.StageCache`).
+"""The stages of the case study, each cached on disk (:class:`pipeline.study.cache.StageCache`).
 
 Stages, in data-flow order (each keyed by its settings and the refs, key and content digest, of
 its inputs, so a changed setting or a recomputed input reruns exactly what depends on it; an
@@ -30,12 +30,12 @@ import numpy as np
 from lftgym.errors import ConfigError, LftgymError
 from lftgym.linearize import linearize
 from lftgym.systems.small import SmallSystem
-from pipeline.cache import Artefact, CacheWriteError, StageCache
-from pipeline.cases import Case, CoverageData, make_case, state_space_lft
-from pipeline.config import StudyConfig
-from pipeline.child import Children, origin
+from pipeline.study.cache import Artefact, CacheWriteError, StageCache
+from pipeline.study.cases import Case, CoverageData, make_case, state_space_lft
+from pipeline.study.config import StudyConfig
+from pipeline.study.child import Children, origin
 from pipeline.coverage_data import default_min_spread, increment_bound, select_runs, sltv_bounds
-from pipeline.results import delta_e_bound
+from pipeline.study.results import delta_e_bound
 
 log = logging.getLogger("lftgym.pipeline")
 
@@ -76,7 +76,7 @@ class Study:
         ``inputs`` maps names to the refs of the artefacts ``compute`` reads. A stage whose
         settings set a wall-clock budget (``max_seconds``: the CFNN's training) and that ran at
         least that long is recorded as ``time_limited``: its result may differ on another run.
-        A write failure raises :class:`~pipeline.cache.CacheWriteError` (what is kept, how to resume).
+        A write failure raises :class:`~pipeline.study.cache.CacheWriteError` (what is kept, how to resume).
         """
         def started():
             log.info("stage %s: started", name)
@@ -408,7 +408,7 @@ class Study:
         """Independent stages ``name -> (settings, compute, inputs)``, up to ``workers`` at once.
 
         Cached stages are read; the others run in forked child processes (one BLAS thread each
-        unless the user set one, see :mod:`pipeline.child`) and are stored as they end. A failure stops the
+        unless the user set one, see :mod:`pipeline.study.child`) and are stored as they end. A failure stops the
         others and raises :class:`StageError` (the stages stored so far are kept). Returns
         ``name -> value``.
         """
@@ -501,7 +501,7 @@ class Study:
         return {job: done[job] for job in jobs}
 
     def _iqc_outcome(self, name: str, key: str, beta: float | None, out, seconds: float) -> dict:
-        """The entry of an analysis that ended (``out`` from :meth:`pipeline.child.Child.poll`) or ran out of time
+        """The entry of an analysis that ended (``out`` from :meth:`pipeline.study.child.Child.poll`) or ran out of time
         (``out`` None); stored unless it failed (a timeout marked ``time_limited``).
 
         Raises

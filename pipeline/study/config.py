@@ -12,7 +12,7 @@ any subset, with one table per section, e.g.::
     budget = 120
 
 Unknown keys and wrong types raise :class:`lftgym.errors.ConfigError` naming the key
-(:mod:`pipeline.settings`). ``python -m pipeline --print-config`` prints the effective settings.
+(:mod:`pipeline.study.settings`). ``python -m pipeline --print-config`` prints the effective settings.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from lftgym.errors import ConfigError
-from pipeline import settings
+from pipeline.study import settings
 
 SYSTEMS = ("uas", "pendulum", "duffing")
 

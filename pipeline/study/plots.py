@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.results import PAIR_TEXT, PAIRS, iqc_entry, pairs_of, sig4
+from pipeline.study.results import PAIR_TEXT, PAIRS, iqc_entry, pairs_of, sig4
 
 
 def _integer_m(ax, ms) -> None:
