@@ -25,7 +25,7 @@ of each run (consecutive samples of a flight, one sample time apart, are strongl
 
 From the selected runs come the SLTV descriptions the IQC analysis is given (:func:`sltv_bounds`):
 ranges over every stored sample and the operating point, rates over samples that are
-consecutive in the simulation only (:func:`increment_bound`).
+consecutive in the simulation only (:func:`ranges_and_increments`, also the CFNN's bounds of mu).
 """
 
 from __future__ import annotations
@@ -189,34 +189,46 @@ def select_runs(unit_samples: Sequence[np.ndarray], spreads, *, min_spread: floa
     return RunSelection(indices, tuple(history[:keep]), rejected, occupied, method, float(min_spread), stride)
 
 
-def increment_bound(runs, steps, of_z) -> np.ndarray:
-    """``max |v(k+1) - v(k)|`` of ``v = of_z(z_bar)`` over samples consecutive in the simulation.
+def ranges_and_increments(values: Sequence[np.ndarray], steps: Sequence[np.ndarray]
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Range and largest increment of sampled signals over runs with gaps (the data of an SLTV description).
 
-    A pair of stored samples counts only where their simulation steps differ by one, so no
-    increment spans samples removed outside H (or a diverged stretch).
+    A pair of stored samples counts as an increment only where both belong to one run and their
+    simulation steps differ by one, so no increment spans samples removed in between (outside H,
+    or a diverged stretch) nor the end of one run and the start of the next.
 
     Parameters
     ----------
-    runs : list of arrays (n_i, n + nu)
-        ``z_bar`` samples of each run, in time order.
-    steps : list of int arrays (n_i,)
-        Each sample's simulation step (:attr:`pipeline.study.cases.CoverageData.steps`).
-    of_z : callable
-        ``z_bar (N, n + nu) -> values (N, k)``.
+    values : sequence of arrays (n_i, k)
+        The signals at the stored samples of each run, in time order (runs without samples are
+        skipped).
+    steps : sequence of int arrays (n_i,)
+        Each sample's simulation step (:attr:`CoverageData.steps`).
+
+    Returns
+    -------
+    lower, upper : arrays (k,)
+        ``min`` and ``max`` of each signal over every stored sample.
+    rate : array (k,)
+        ``max |v(k+1) - v(k)|`` of each signal over samples consecutive in the simulation.
+
+    Raises
+    ------
+    ConfigError
+        No run has a sample, or no two samples are consecutive.
     """
-    rate = None
-    for z, k in zip(runs, steps):
-        if len(z) < 2:
-            continue
-        consecutive = np.diff(np.asarray(k)) == 1
-        if not consecutive.any():
-            continue
-        inc = np.abs(np.diff(of_z(z), axis=0))[consecutive].max(axis=0)
-        rate = inc if rate is None else np.maximum(rate, inc)
-    if rate is None:
+    runs = [(np.asarray(v), np.asarray(k)) for v, k in zip(values, steps) if len(v)]
+    if not runs:
+        raise ConfigError("no coverage sample was selected; the parameter bounds cannot be taken from data")
+    every = np.concatenate([v for v, _ in runs])
+    step = np.concatenate([k for _, k in runs])
+    run = np.repeat(np.arange(len(runs)), [len(v) for v, _ in runs])
+    consecutive = (np.diff(step) == 1) & (np.diff(run) == 0)
+    if not consecutive.any():
         raise ConfigError("no two selected samples are consecutive in time: the rate bounds cannot be "
                           "taken from data; select longer runs (coverage.n_segments, segment_steps)")
-    return rate
+    rate = np.abs(np.diff(every, axis=0))[consecutive].max(axis=0)
+    return every.min(axis=0), every.max(axis=0), rate
 
 
 def sltv_bounds(runs, of_z, names, margin: float) -> dict:
@@ -225,7 +237,7 @@ def sltv_bounds(runs, of_z, names, margin: float) -> dict:
     The range is ``[min, max]`` of the parameters over every stored sample of the runs (the
     samples inside H) and the operating point (``z_bar = 0``, where every falsification run of
     ``Delta_E`` starts), widened by ``margin * (max - min)`` on both sides; the rate is the largest
-    ``|v(k+1) - v(k)|`` over samples consecutive in the simulation (:func:`increment_bound`),
+    ``|v(k+1) - v(k)|`` over samples consecutive in the simulation (:func:`ranges_and_increments`),
     times ``1 + margin``. Each entry records the ``margin``.
 
     Parameters
@@ -239,13 +251,11 @@ def sltv_bounds(runs, of_z, names, margin: float) -> dict:
     margin : float
         Relative margin (``iqc.margin``).
     """
-    values = [of_z(z) for z in runs.runs if len(z)]
-    if not values:
-        raise ConfigError("no coverage sample was selected; the parameter bounds cannot be taken from data")
-    trim = of_z(np.zeros((1, runs.runs[0].shape[1])))
-    every = np.concatenate([*values, trim])
-    lo, hi = every.min(axis=0), every.max(axis=0)
-    rate = increment_bound(runs.runs, runs.steps, of_z) * (1.0 + margin)
+    stored = [(z, k) for z, k in zip(runs.runs, runs.steps) if len(z)]
+    lo, hi, rate = ranges_and_increments([of_z(z) for z, _ in stored], [k for _, k in stored])
+    trim = of_z(np.zeros((1, runs.runs[0].shape[1])))[0]
+    lo, hi = np.minimum(lo, trim), np.maximum(hi, trim)
+    rate = rate * (1.0 + margin)
     pad = margin * (hi - lo)
     return {n: {"range": [float(lo[i] - pad[i]), float(hi[i] + pad[i])], "rate": float(rate[i]),
                 "margin": float(margin)} for i, n in enumerate(names)}

@@ -1,5 +1,6 @@
 """Parameter and rate bounds for the IQC from coverage runs: increments only between samples that
-are consecutive in the simulation (pipeline.coverage_data.sltv_bounds)."""
+are consecutive in the simulation (pipeline.coverage_data.sltv_bounds), the one function behind them
+(ranges_and_increments) and the CFNN's bounds of mu by it."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import pytest
 
 from lftgym.errors import ConfigError
 from pipeline.study.cases import CoverageData
-from pipeline.coverage_data import increment_bound, sltv_bounds
+from pipeline.cfnn import trajectory_bounds
+from pipeline.coverage_data import ranges_and_increments, sltv_bounds
 
 
 def _database(runs: list[np.ndarray], steps: list[np.ndarray]) -> CoverageData:
@@ -58,10 +60,29 @@ def test_rates_over_several_runs_and_no_consecutive_pair_is_an_error():
     a = np.array([[0.0], [1.0], [1.5], [9.0]])
     b = np.array([[5.0], [3.0]])
     # run a: steps 0, 1, 2 then 7 (gap); run b: steps 4, 5
-    rate = increment_bound([a, b], [np.array([0, 1, 2, 7]), np.array([4, 5])], lambda v: v)
+    lower, upper, rate = ranges_and_increments([a, b], [np.array([0, 1, 2, 7]), np.array([4, 5])])
     np.testing.assert_allclose(rate, [2.0])
+    assert (lower[0], upper[0]) == (0.0, 9.0)
     with pytest.raises(ConfigError, match="consecutive"):
-        increment_bound([a], [np.array([0, 2, 4, 6])], lambda v: v)
+        ranges_and_increments([a], [np.array([0, 2, 4, 6])])
+    with pytest.raises(ConfigError, match="no coverage sample"):
+        ranges_and_increments([a[:0]], [np.zeros(0, int)])
+
+
+def test_no_increment_spans_two_runs_whose_steps_follow_on():
+    """Run a ends at step 3 and run b starts at step 4: b's first sample does not follow a's last."""
+    a = np.array([[0.0], [1.0], [1.5], [1.0]])
+    b = np.array([[9.0], [8.0]])
+    _, _, rate = ranges_and_increments([a, np.zeros((0, 1)), b], [np.arange(4), np.zeros(0, int), np.arange(4, 6)])
+    np.testing.assert_allclose(rate, [1.0])                    # not |9 - 1| = 8
+
+
+def test_the_cfnn_trajectory_bounds_are_the_ranges_and_increments_of_runs_without_gaps():
+    mu = np.random.default_rng(3).normal(size=(5, 40, 2))
+    bounds, rate = trajectory_bounds(mu)
+    # min, max and the differences of the same pairs: exact operations, so equal to the last bit
+    np.testing.assert_array_equal(bounds, np.stack([mu.min(axis=(0, 1)), mu.max(axis=(0, 1))], axis=1))
+    np.testing.assert_array_equal(rate, np.abs(np.diff(mu, axis=1)).max(axis=(0, 1)))
 
 
 def test_range_includes_the_operating_point():

@@ -12,6 +12,7 @@ from lftgym._checks import as_finite_array
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.lft import LFT
 from lftgym.polylpv import PolyLPV
+from pipeline.coverage_data import ranges_and_increments
 from pipeline.lft import realize as realize_lft
 
 Poly = dict[tuple[int, ...], float]
@@ -178,6 +179,8 @@ def expand_lpv(lpv: PolyLPV, W, b, *, names: Sequence[str] | None = None) -> Pol
 def trajectory_bounds(mu) -> tuple[np.ndarray, np.ndarray]:
     """Bounds of mu and of its increments from trajectories, for the IQC analysis.
 
+    The trajectories are runs without gaps (:func:`pipeline.coverage_data.ranges_and_increments`).
+
     Parameters
     ----------
     mu : array, shape (batch, N, m) or (N, m)
@@ -193,12 +196,10 @@ def trajectory_bounds(mu) -> tuple[np.ndarray, np.ndarray]:
     mu = as_finite_array(mu, "mu trajectories")
     if mu.ndim == 2:
         mu = mu[None]
-    if mu.ndim != 3 or mu.shape[1] < 2:
-        raise ShapeError(f"mu trajectories must have shape (batch, N >= 2, m), got {mu.shape}")
-    flat = mu.reshape(-1, mu.shape[-1])
-    bounds = np.stack([flat.min(axis=0), flat.max(axis=0)], axis=1)
-    rate = np.abs(np.diff(mu, axis=1)).reshape(-1, mu.shape[-1]).max(axis=0)
-    return bounds, rate
+    if mu.ndim != 3 or mu.shape[0] < 1 or mu.shape[1] < 2:
+        raise ShapeError(f"mu trajectories must have shape (batch >= 1, N >= 2, m), got {mu.shape}")
+    lower, upper, rate = ranges_and_increments(list(mu), [np.arange(mu.shape[1])] * mu.shape[0])
+    return np.stack([lower, upper], axis=1), rate
 
 
 @dataclass(frozen=True)

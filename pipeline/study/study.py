@@ -34,7 +34,7 @@ from pipeline.study.cache import Artefact, CacheWriteError, StageCache
 from pipeline.study.cases import Case, CoverageData, make_case, state_space_lft
 from pipeline.study.config import StudyConfig
 from pipeline.study.child import Children, origin
-from pipeline.coverage_data import default_min_spread, increment_bound, select_runs, sltv_bounds
+from pipeline.coverage_data import default_min_spread, ranges_and_increments, select_runs, sltv_bounds
 from pipeline.study.results import delta_e_bound
 
 log = logging.getLogger("lftgym.pipeline")
@@ -279,8 +279,8 @@ class Study:
             ip, iq, ir, iphi, ith = (states.index(v) for v in ("p", "q", "r", "phi", "theta"))
             x = z + np.concatenate([case.x0, case.u0])
             euler = x[:, ip] + (x[:, iq] * np.sin(x[:, iphi]) + x[:, ir] * np.cos(x[:, iphi])) * np.tan(x[:, ith])
-            rate_check["phi"] = {"rate": float(increment_bound(selected.runs, selected.steps,
-                                                                lambda v: v[:, [iphi]])[0]),
+            rate = ranges_and_increments([run[:, [iphi]] for run in selected.runs], selected.steps)[2]
+            rate_check["phi"] = {"rate": float(rate[0]),
                                  "p_max_dt": float(np.abs(x[:, ip]).max() * case.dt),
                                  "phi_dot_max_dt": float(np.abs(euler).max() * case.dt)}
         return {"method": cov.method, "n_runs": len(cov.runs), "n_simulations": cov.n_simulations,
