@@ -83,7 +83,7 @@ def run_one(name: str, solver: str, method: str) -> dict:
 
 def sizes(name: str) -> str:
     """Sizes of the KYP SDP of one case, assembled but not solved."""
-    from pipeline.iqc.analysis import assemble
+    from pipeline.iqc.assembly import assemble
 
     lft, unc, signals = build(name)
     t0 = time.perf_counter()
@@ -145,7 +145,7 @@ def floor(name: str, rate: float) -> str:
     """Operations of one IPM iteration of a case on its initial grid, and their seconds at ``rate``."""
     from pipeline.iqc import frequency as fd
     from pipeline.iqc import ipm
-    from pipeline.iqc.analysis import assemble
+    from pipeline.iqc.assembly import assemble
 
     lft, unc, signals = build(name)
     aug, mults, terms, cons = assemble(lft, unc, signals=signals)

@@ -144,7 +144,8 @@ def test_frequency_route_matches_kyp(sltv_lft, rate_gammas):
 def test_pencil_test_agrees_with_a_dense_sweep():
     lft = random_lft(4, {}, 2, 2, seed=0)
     g = hinf_norm(_nominal(lft))[0]
-    from pipeline.iqc.analysis import PlantSignals, recentre
+    from pipeline.iqc.assembly import recentre
+    from pipeline.iqc.kyp import PlantSignals
     from pipeline.iqc.kyp import Augmented
     aug = Augmented(PlantSignals(recentre(lft, np.zeros(0)), np.zeros(0, int), 0, [0, 1], [0, 1]))
     aug.finalize()
@@ -165,7 +166,8 @@ def test_fdi_failure_the_pencil_misses_is_located_by_the_probe(monkeypatch):
     import pipeline.iqc.frequency as fd_mod
     lft = random_lft(4, {}, 2, 2, seed=0)
     g, w_peak = hinf_norm(_nominal(lft))
-    from pipeline.iqc.analysis import PlantSignals, recentre
+    from pipeline.iqc.assembly import recentre
+    from pipeline.iqc.kyp import PlantSignals
     from pipeline.iqc.kyp import Augmented
     aug = Augmented(PlantSignals(recentre(lft, np.zeros(0)), np.zeros(0, int), 0, [0, 1], [0, 1]))
     aug.finalize()
@@ -263,7 +265,7 @@ def test_swapping_identity_of_the_rate_bounded_multiplier():
 
 
 def test_well_posedness_test():
-    from pipeline.iqc.analysis import assemble, well_posed
+    from pipeline.iqc.assembly import assemble, well_posed
 
     def lft_with(gww):
         G = np.zeros((1 + 2 + 1, 1 + 2 + 1))
@@ -280,7 +282,7 @@ def test_well_posedness_test():
 
 
 def test_recentring_preserves_the_lpv_matrices():
-    from pipeline.iqc.analysis import recentre
+    from pipeline.iqc.assembly import recentre
     lft = random_lft(3, {"a": 2, "b": 1}, 2, 2, seed=9)
     centers = np.array([0.3, 0.3, -0.4])
     p = recentre(lft, centers)

@@ -13,7 +13,7 @@ from lftgym.errors import ConfigError
 from pipeline.iqc import SLTV, BandedWhite, NormBounded, analyze, hinf_norm
 from pipeline.iqc import frequency as fd
 from pipeline.iqc import ipm
-from pipeline.iqc.analysis import assemble
+from pipeline.iqc.assembly import assemble
 from pipeline.iqc.examples import random_lft
 
 
@@ -171,26 +171,27 @@ def test_warm_start_on_a_refined_grid_reaches_the_cold_optimum_in_fewer_iteratio
 def test_back_off_bisection_finds_the_smallest_back_off_that_holds():
     # no uncertainty: the FDI holds iff gamma2 >= ||G||^2 (normalised), so which back-offs hold is
     # known; the bisection must pick the same one as checking them all in order
-    from pipeline.iqc.analysis import _BACKOFF, _backed_off, _numeric
+    from pipeline.iqc.assembly import numeric_terms_and_problems
+    from pipeline.iqc.whole_circle import BACKOFF, backed_off
 
     lft = random_lft(4, {}, 2, 2, seed=0)
     aug, mults, _, _ = assemble(lft, {})
-    num_terms, problems = _numeric(mults, aug)
+    num_terms, problems = numeric_terms_and_problems(mults, aug)
     assert not problems
     p = lft.partition()
     g2 = hinf_norm(StateSpace(p["xx"], p["xu"], p["yx"], p["yu"], 1.0))[0] ** 2
     for below in (0.0, 1e-6, 1e-4, 5e-4):
         gamma2 = g2 * (1 - below)
-        in_order = next(gamma2 * (1 + t) + t for t in _BACKOFF
+        in_order = next(gamma2 * (1 + t) + t for t in BACKOFF
                         if fd.fdi_holds(aug, fd.numeric_Q(aug, num_terms, gamma2 * (1 + t) + t, 0.0))[0])
-        found, t, (Q, failing, lam0) = _backed_off(aug, num_terms, gamma2)
+        found, t, (Q, failing, lam0) = backed_off(aug, num_terms, gamma2)
         assert found == in_order == gamma2 * (1 + t) + t and found >= g2 * (1 - 1e-9) and lam0 < 0
-    none, t, (Q, failing, _) = _backed_off(aug, num_terms, 0.5 * g2)
+    none, t, (Q, failing, _) = backed_off(aug, num_terms, 0.5 * g2)
     assert none is None and t is None and failing.size and not fd.fdi_holds(aug, Q)[0]
 
 
 def test_screened_round_is_refined_early_or_finished_to_the_cold_optimum():
-    from pipeline.iqc.analysis import _screened
+    from pipeline.iqc.frequency_route import _screened
 
     lft = random_lft(6, {"a": 3, "b": 2, "E": 3}, 3, 2, seed=7)
     unc = {"a": SLTV((-1, 1), rate=0.2), "b": SLTV((-0.5, 1.0)), "E": NormBounded(0.2, shape=(2, 2))}

@@ -20,7 +20,7 @@ import pytest
 from lftgym import LFT, StateSpace
 from lftgym.control import hinf_norm as control_hinf_norm
 from pipeline.iqc import NormBounded, analyze, hinf_norm
-from pipeline.iqc.analysis import assemble
+from pipeline.iqc.assembly import assemble
 from pipeline.iqc.frequency import fdi_holds
 
 PLANTS = {

@@ -556,7 +556,7 @@ class Study:
 
 
 def _iqc_summary(result) -> dict:
-    from pipeline.iqc.analysis import BACKOFF_LIMIT
+    from pipeline.iqc.whole_circle import BACKOFF_LIMIT
     return {"gamma": result.gamma, "verified": result.verified, "status": result.status,
             "message": result.message, "lmi_dim": result.lmi_dim, "gamma_grid": result.gamma_solver,
             "backoff": result.backoff,

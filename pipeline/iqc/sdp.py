@@ -1,0 +1,47 @@
+"""The SDP solvers of the analysis: the project's interior-point method by name, any installed cvxpy
+solver, and one cvxpy solve with its status, seconds and message."""
+
+from __future__ import annotations
+
+import time
+
+import cvxpy as cp
+
+from lftgym.errors import ConfigError
+
+IPM = "IPM"
+"""The structure-exploiting interior-point method of :mod:`pipeline.iqc.ipm` (frequency route)."""
+SOLVER_DEFAULTS = {"SCS": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iters": 20000}}
+
+
+def check_solver(solver: str, method: str) -> str:
+    """The solver's name in capitals; :class:`ConfigError` for an unknown one or IPM off the frequency route."""
+    name = str(solver).upper()
+    if name == IPM:
+        if method != "frequency":
+            raise ConfigError(f"solver {IPM!r} (pipeline.iqc.ipm) solves the frequency route only; "
+                              f"use method='frequency' or a cvxpy solver {cp.installed_solvers()}")
+        return name
+    if name not in cp.installed_solvers():
+        raise ConfigError(f"unknown or uninstalled solver {solver!r}; installed: "
+                          f"{[IPM, *cp.installed_solvers()]}")
+    return name
+
+
+def solve_cvxpy(problem: cp.Problem, solver: str, options: dict | None, verbose: bool) -> tuple[str, float, str]:
+    """Solve with :data:`SOLVER_DEFAULTS` under ``options``: ``(status, solver seconds, error message)``."""
+    opts = dict(SOLVER_DEFAULTS.get(solver, {}))
+    opts.update(options or {})
+    t0 = time.perf_counter()
+    try:
+        problem.solve(solver=solver, verbose=verbose, **opts)
+    except cp.error.SolverError as exc:
+        return "solver_error", time.perf_counter() - t0, str(exc)
+    stats = problem.solver_stats
+    return str(problem.status), (stats.solve_time if stats and stats.solve_time else
+                                 time.perf_counter() - t0), ""
+
+
+def n_variables(problem: cp.Problem) -> int:
+    """Scalar decision variables of a cvxpy problem."""
+    return sum(v.size for v in problem.variables())
