@@ -1,7 +1,7 @@
 """Selection of simulation runs into the CFNN's training set (the paper's Section VI-2).
 
-Falsification with the Coverage environment produces a database of runs, each with its samples
-inside the envelope and its spread V_i. Runs with V_i < L_v are rejected (:func:`default_min_spread`
+Falsification with the Coverage environment produces a database of runs (:class:`CoverageData`),
+each with its samples inside the envelope and its spread V_i. Runs with V_i < L_v are rejected (:func:`default_min_spread`
 derives L_v from the envelope when none is given); from the rest, runs are added one at a time
 while the modified L2-star discrepancy (MD, as scipy.stats.qmc.discrepancy with method "MD";
 lower is more uniform) of the selected samples keeps improving: the selection stops after
@@ -31,11 +31,67 @@ consecutive in the simulation only (:func:`ranges_and_increments`, also the CFNN
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from lftgym.errors import ConfigError
+
+
+@dataclass
+class CoverageData:
+    """The simulation database after the search: per run its in-envelope samples and spread.
+
+    Attributes
+    ----------
+    runs : list of arrays (n_i, n + nu)
+        ``z_bar = [x_bar; u_bar]`` samples of each run inside the envelope, in time order.
+    steps : list of int arrays (n_i,)
+        Each sample's index in its simulation: samples ``j, j + 1`` of a run are consecutive in
+        time only where their steps differ by one (the samples outside H in between are removed).
+    unit : list of arrays (n_i, d)
+        The same samples as envelope variables normalised to the unit cube.
+    spreads : array (n_runs,)
+        Spread V_i of each run.
+    uniform_spread : float
+        ``V_H``: the spread of a run of the full horizon whose samples are uniform over H (the
+        scale of the default L_v, :func:`default_min_spread`).
+    curve : array or None
+        Best spread so far per simulation of the search (None for random runs).
+    n_simulations : int
+        Simulations spent (search plus replay).
+    method : str
+        How the runs were produced.
+    """
+
+    runs: list[np.ndarray]
+    steps: list[np.ndarray]
+    unit: list[np.ndarray]
+    spreads: np.ndarray
+    uniform_spread: float
+    curve: np.ndarray | None
+    n_simulations: int
+    method: str
+    extras: dict = field(default_factory=dict)
+
+    def subset(self, indices: Sequence[int]) -> CoverageData:
+        """The database of the runs ``indices`` only (e.g. the selected ones), in that order."""
+        pick = list(indices)
+        return CoverageData([self.runs[i] for i in pick], [self.steps[i] for i in pick],
+                            [self.unit[i] for i in pick], self.spreads[pick] if pick else self.spreads[:0],
+                            self.uniform_spread, self.curve, self.n_simulations, self.method, dict(self.extras))
+
+
+def uniform_spread(lower: np.ndarray, upper: np.ndarray, horizon: int) -> float:
+    """``V_H``: the expected spread of ``horizon`` samples uniform over the box ``[lower, upper]``.
+
+    ``lower``, ``upper`` are the bounds of the state deviations from the operating point; the
+    spread weighs each deviation by the inverse squared width (the Coverage env's V), and a
+    uniform deviation on ``[a, b]`` has ``E[x^2] = (a^2 + a b + b^2) / 3``.
+    """
+    a, b = np.asarray(lower, float), np.asarray(upper, float)
+    width = np.maximum(b - a, 1e-12)
+    return float(horizon * np.sum((a * a + a * b + b * b) / (3.0 * width ** 2)))
 
 
 @dataclass(frozen=True)
@@ -71,7 +127,7 @@ def default_min_spread(uniform_spread: float, fraction: float) -> float:
     Parameters
     ----------
     uniform_spread : float
-        ``V_H``, e.g. :attr:`pipeline.study.cases.CoverageData.uniform_spread`.
+        ``V_H``, e.g. :attr:`CoverageData.uniform_spread`.
     fraction : float
         Linear size of the central box, a fraction of H in [0, 1].
     """
@@ -259,3 +315,53 @@ def sltv_bounds(runs, of_z, names, margin: float) -> dict:
     pad = margin * (hi - lo)
     return {n: {"range": [float(lo[i] - pad[i]), float(hi[i] + pad[i])], "rate": float(rate[i]),
                 "margin": float(margin)} for i, n in enumerate(names)}
+
+
+def coverage_summary(cov: CoverageData, sel: RunSelection, names: Sequence[str], variables: Sequence[str], *,
+                     state_names: Sequence[str], z0: np.ndarray, dt: float) -> dict:
+    """The database, the selection, the spans of H and the rate check, as the study reports them.
+
+    ``range_fraction``: per selection variable, the share of the envelope's range that the
+    selected samples span (``max - min`` of the normalised samples). ``rate_check`` (systems
+    with states ``p`` and ``phi``, the UAS): the largest increment of ``phi`` per sample over
+    consecutive samples of the selected runs beside its kinematic counterparts, ``max |p| dt``
+    and ``max |phi_dot| dt`` with ``phi_dot = p + (q sin phi + r cos phi) tan theta``.
+
+    Parameters
+    ----------
+    cov : CoverageData
+        The whole database.
+    sel : RunSelection
+        The selection from it (:func:`select_runs`).
+    names, variables : sequence of str
+        The envelope's variables (the columns of ``cov.unit``) and the selection variables.
+    state_names : sequence of str
+        The system's states (the first columns of the samples ``z_bar``).
+    z0 : array (n + nu,)
+        The operating point ``[x0; u0]``.
+    dt : float
+        Sample time.
+    """
+    unit = np.concatenate([cov.unit[i] for i in sel.indices]) if sel.indices else np.zeros((0, len(names)))
+    span = np.ptp(unit, axis=0) if len(unit) else np.zeros(len(names))
+    selected = cov.subset(sel.indices)
+    states = list(state_names)
+    rate_check = {}
+    if {"p", "q", "r", "phi", "theta"} <= set(states) and selected.runs:
+        z = np.concatenate(selected.runs)
+        ip, iq, ir, iphi, ith = (states.index(v) for v in ("p", "q", "r", "phi", "theta"))
+        x = z + z0
+        euler = x[:, ip] + (x[:, iq] * np.sin(x[:, iphi]) + x[:, ir] * np.cos(x[:, iphi])) * np.tan(x[:, ith])
+        rate = ranges_and_increments([run[:, [iphi]] for run in selected.runs], selected.steps)[2]
+        rate_check["phi"] = {"rate": float(rate[0]),
+                             "p_max_dt": float(np.abs(x[:, ip]).max() * dt),
+                             "phi_dot_max_dt": float(np.abs(euler).max() * dt)}
+    return {"method": cov.method, "n_runs": len(cov.runs), "n_simulations": cov.n_simulations,
+            "rejected": len(sel.rejected), "L_v": sel.min_spread, "uniform_spread": cov.uniform_spread,
+            "selection": sel.method, "selected": list(sel.indices), "n_runs_selected": len(sel.indices),
+            "n_samples": int(sum(len(r) for r in selected.runs)),
+            "range_fraction": {v: float(span[names.index(v)]) for v in variables},
+            "rate_check": rate_check, "discrepancy": list(sel.discrepancy), "md_stride": sel.stride,
+            "occupied_cells": sel.occupied_cells,
+            "spreads": cov.spreads.tolist(), "curve": None if cov.curve is None else cov.curve.tolist(),
+            "unit_samples": unit, "variables": list(names), **cov.extras}

@@ -9,8 +9,10 @@ import logging
 import os
 import shutil
 import stat
+import sys
 import tempfile
 import time
+import types
 
 import numpy as np
 import pytest
@@ -18,10 +20,12 @@ from test_pipeline import TINY, two_masses
 
 import pipeline.study.cache
 from lftgym.errors import ConfigError, LftgymError
-from pipeline.study.cache import CacheWriteError, StageCache, content_digest, stage_key
 from pipeline.cfnn import CFNN
+from pipeline.coverage_data import CoverageData
+from pipeline.study.cache import CacheWriteError, StageCache, content_digest, stage_key
 from pipeline.study.config import load_config
-from pipeline.study.study import StageError, Study
+from pipeline.study.stages import StageError
+from pipeline.study.study import Study
 
 
 def test_key_depends_on_settings_and_inputs_only():
@@ -108,6 +112,25 @@ def test_result_that_reached_its_time_limit_is_marked(tmp_path):
     unlimited = cache.run("unlimited", {}, lambda: time.sleep(0.05))
     assert (slow.time_limited, quick.time_limited, unlimited.time_limited) == (True, False, False)
     assert cache.load("slow", slow.key).time_limited and slow.entry()["time_limited"]
+
+
+def test_artefact_pickled_before_the_coverage_data_moved_is_read_as_the_class_it_is_now(tmp_path, monkeypatch):
+    """A coverage database stored while CoverageData lived in pipeline.cases (before the runner moved to
+    pipeline.study) is served from the cache with its stored digest, so the stages below it keep their keys."""
+    db = CoverageData([np.ones((3, 2))], [np.arange(3)], [np.zeros((3, 1))], np.array([2.5]), 1.0, None, 3, "old")
+    cache = StageCache(tmp_path)
+    with monkeypatch.context() as old_layout:
+        module = types.ModuleType("pipeline.cases")
+        module.CoverageData = CoverageData
+        old_layout.setitem(sys.modules, "pipeline.cases", module)
+        old_layout.setattr(CoverageData, "__module__", "pipeline.cases")
+        stored = cache.save("coverage", "k", db, seconds=1.0)
+    assert b"pipeline.cases" in (tmp_path / "coverage-k.pkl").read_bytes()     # written in the old layout
+    assert "pipeline.cases" not in sys.modules and CoverageData.__module__ == "pipeline.coverage_data"
+    art = StageCache(tmp_path).load("coverage", "k")
+    assert type(art.value) is CoverageData and art.digest == stored.digest
+    assert art.value.method == "old" and art.value.spreads.tolist() == [2.5]
+    np.testing.assert_array_equal(art.value.runs[0], db.runs[0])
 
 
 def test_interrupted_compute_leaves_no_artefact(tmp_path):

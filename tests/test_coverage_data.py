@@ -77,7 +77,7 @@ def test_md_on_every_stride_th_sample_beyond_md_samples():
 
 def test_default_threshold_is_the_spread_of_a_central_box():
     # V of a run of n samples uniform over [a, b] (one variable, width b - a): n (a^2 + ab + b^2) / (3 w^2)
-    from pipeline.study.cases import uniform_spread
+    from pipeline.coverage_data import uniform_spread
 
     v_h = uniform_spread(np.array([-1.0, -3.0]), np.array([3.0, 1.0]), 200)
     sample = np.random.default_rng(2).uniform([-1.0, -3.0], [3.0, 1.0], (200000, 2)) / 4.0

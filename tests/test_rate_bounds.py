@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from lftgym.errors import ConfigError
-from pipeline.study.cases import CoverageData
 from pipeline.cfnn import trajectory_bounds
-from pipeline.coverage_data import ranges_and_increments, sltv_bounds
+from pipeline.coverage_data import CoverageData, ranges_and_increments, sltv_bounds
 
 
 def _database(runs: list[np.ndarray], steps: list[np.ndarray]) -> CoverageData:

@@ -4,16 +4,19 @@ For the UAS EOM: PNLSS model (eq. (6)) and its LPV form with ``v`` factored out 
 ``rho = [p, q, r, phi, theta, psi]``), training data from closed-loop flights of the case study
 (``z_bar = [x_bar; u_bar]`` samples; flights that diverge or leave the default envelope are
 dropped), then for each m the CFNN (eq. (13)), the PCA baseline on the same split, and the Delta
-size of the reduced LFT.
+size of the reduced LFT. :func:`reduce_on_runs` is the same comparison at one m on the coverage
+runs, the CFNN stage of ``python -m pipeline``.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import torch
 
 from lftgym.errors import ConfigError
 from lftgym.polylpv import PolyLPV
@@ -25,6 +28,8 @@ from pipeline.cfnn.training import CFNN
 from pipeline.lft import realize as realize_lft
 from pipeline.lpv import LPVFactorization
 from pipeline.pnlss import PNLSS
+
+log = logging.getLogger("lftgym.pipeline")
 
 
 @dataclass(frozen=True)
@@ -185,3 +190,53 @@ def format_table(case: Case, rows: Sequence[StudyRow]) -> str:
 def rows_as_dicts(rows: Sequence[StudyRow]) -> list[dict]:
     """The rows as JSON-ready dictionaries."""
     return [asdict(r) for r in rows]
+
+
+def reduce_on_runs(lpv: PolyLPV, W1, runs: Sequence[np.ndarray], *, m: int, dt: float, epochs: int,
+                   patience: int, lr: float, sigma_bar: float, batch_size: int, val_fraction: float,
+                   max_seconds: float | None, seed: int | None) -> dict:
+    """CFNN (trim-exact, early stopping on held-out runs) and PCA reductions to m parameters.
+
+    The study's CFNN stage: both reductions on the same split of ``runs`` (whole runs held out,
+    ``val_fraction`` of the samples), the minibatch no larger than the training set, the CFNN's
+    reduced LPV realised as an LFT with sample time ``dt``, the PCA's for its Delta size.
+
+    Parameters
+    ----------
+    lpv : PolyLPV
+        The l-parameter system.
+    W1 : array (l, n + nu)
+        Its scheduling matrix, ``rho = W1 z_bar`` (eq. (10)).
+    runs : sequence of arrays (n_i, n + nu)
+        ``z_bar`` samples of each selected run.
+    m : int
+        Reduced size.
+    dt : float
+        Sample time of the reduced LFT.
+    epochs, patience, lr, sigma_bar, batch_size, val_fraction, max_seconds, seed
+        The CFNN's settings (:class:`~pipeline.cfnn.training.CFNN`; ``max_epochs = epochs``).
+
+    Returns
+    -------
+    dict
+        Losses, Delta sizes, epochs, how training stopped, its history and seconds, and under
+        ``"reduced"`` the CFNN's reduced LPV, encoder and LFT.
+    """
+    torch.set_num_threads(1)
+    data = np.concatenate(runs, axis=0)
+    groups = np.repeat(np.arange(len(runs)), [len(r) for r in runs])
+    net = CFNN(m=m, max_epochs=epochs, patience=patience, lr=lr, sigma_bar=sigma_bar,
+               batch_size=min(batch_size, max(1, int(data.shape[0] * (1 - val_fraction)) - 1)),
+               val_fraction=val_fraction, max_seconds=max_seconds, seed=seed
+               ).fit(lpv, W1, data, groups=groups)
+    log.info("cfnn m=%d: stopped %s after %d epochs (best %d), validation on held-out %s", m,
+             net.stopped_, len(net.history_) - 1, net.best_epoch_, net.split_)
+    pca = PCAReduction(m=m, val_fraction=val_fraction, seed=seed).fit(lpv, W1, data, groups=groups)
+    red = net.reduce(realize=False)
+    lft = realize_lft(red.lpv, dt=dt)
+    pca_lft = realize_lft(pca.reduce().lpv)
+    return {"m": m, "train_loss": net.train_loss_, "val_loss": net.val_loss_,
+            "pca_train_loss": pca.train_loss_, "pca_val_loss": pca.val_loss_, "delta_size": lft.size,
+            "pca_delta_size": pca_lft.size, "epochs": len(net.history_) - 1, "best_epoch": net.best_epoch_,
+            "stopped": net.stopped_, "validation": net.split_, "seconds": net.seconds_, "history": net.history_,
+            "reduced": {"lpv": red.lpv, "encoder": red.encoder, "lft": lft}}

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from pipeline.iqc.whole_circle import BACKOFF_LIMIT
+
 
 @dataclass
 class IQCResult:
@@ -69,6 +71,20 @@ class IQCResult:
     multipliers: dict = field(default_factory=dict)
     message: str = ""
     output_scale: float = 1.0
+
+    @property
+    def above_grid_solution(self) -> bool:
+        """Verified only with a back-off beyond :data:`~pipeline.iqc.whole_circle.BACKOFF_LIMIT`: a
+        gamma looser than its grid solution (the refinement ended before one held at the round's
+        back-offs)."""
+        return self.verified and self.backoff > BACKOFF_LIMIT
+
+    def summary(self) -> dict:
+        """The entry a study reports: gamma, verified, status, message, LMI size, the grid
+        solution's gamma (``gamma_grid``), the back-off and :attr:`above_grid_solution`."""
+        return {"gamma": self.gamma, "verified": self.verified, "status": self.status,
+                "message": self.message, "lmi_dim": self.lmi_dim, "gamma_grid": self.gamma_solver,
+                "backoff": self.backoff, "above_grid_solution": self.above_grid_solution}
 
 
 def finish_result(nvar: int, aug, status, msg, t_build, t_solve, base, **extra) -> IQCResult:

@@ -19,6 +19,7 @@ says what is kept and how to resume.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import os
@@ -39,6 +40,9 @@ log = logging.getLogger("lftgym.pipeline")
 _MAGIC = b"lftgym-stage-v2\n"
 _OLD_MAGICS = (b"lftgym-stage-v1\n",)
 _CLOCK_KEYS = frozenset({"seconds", "timings"})
+#: modules that classes in stored artefacts were pickled from, and where those classes are now
+#: (the coverage database moved with the runner's move to pipeline.study)
+_MOVED = {"pipeline.cases": "pipeline.coverage_data"}
 
 
 class CacheWriteError(LftgymError, OSError):
@@ -80,6 +84,13 @@ def _without_clock(value: Any) -> Any:
     if isinstance(value, tuple):
         return tuple(_without_clock(v) for v in value)
     return value
+
+
+class _Unpickler(pickle.Unpickler):
+    """Reads artefacts pickled before a class moved (:data:`_MOVED`) as the class it is now."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        return super().find_class(_MOVED.get(module, module), name)
 
 
 def content_digest(value: Any) -> str:
@@ -187,7 +198,8 @@ class StageCache:
             record = pickle.loads(body)
             owner = (record["stage"], record["key"])
             if owner == (stage, key):
-                art = Artefact(stage=stage, key=key, digest=record["digest"], value=pickle.loads(record["value"]),
+                value = _Unpickler(io.BytesIO(record["value"])).load()
+                art = Artefact(stage=stage, key=key, digest=record["digest"], value=value,
                                seconds=record["seconds"], time_limited=record["time_limited"], from_cache=True)
         except Exception as exc:  # noqa: BLE001 - any unreadable file is recomputed
             log.warning("stage %s: cached artefact %s is corrupt (%s); recomputing it", stage, path.name, exc)

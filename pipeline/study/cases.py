@@ -20,7 +20,6 @@ from __future__ import annotations
 import functools
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -35,67 +34,12 @@ from lftgym.linearize import linearize
 from lftgym.polylpv import PolyLPV
 from lftgym.system import NonlinearSystem
 from lftgym.systems.small import SmallSystem
-from pipeline.study.config import CoverageConfig, EnvelopeConfig, ErrorGainConfig, StudyConfig
+from pipeline.coverage_data import CoverageData, uniform_spread
 from pipeline.interconnect import feedback
+from pipeline.study.config import CoverageConfig, EnvelopeConfig, ErrorGainConfig, StudyConfig
 
 #: ``model`` of an error environment: "linear" (m = 0) or a PolyLPV with its scheduling map
 Model = str | tuple[PolyLPV, Callable[[np.ndarray, np.ndarray], np.ndarray] | None]
-
-
-@dataclass
-class CoverageData:
-    """The simulation database after the search: per run its in-envelope samples and spread.
-
-    Attributes
-    ----------
-    runs : list of arrays (n_i, n + nu)
-        ``z_bar = [x_bar; u_bar]`` samples of each run inside the envelope, in time order.
-    steps : list of int arrays (n_i,)
-        Each sample's index in its simulation: samples ``j, j + 1`` of a run are consecutive in
-        time only where their steps differ by one (the samples outside H in between are removed).
-    unit : list of arrays (n_i, d)
-        The same samples as envelope variables normalised to the unit cube.
-    spreads : array (n_runs,)
-        Spread V_i of each run.
-    uniform_spread : float
-        ``V_H``: the spread of a run of the full horizon whose samples are uniform over H (the
-        scale of the default L_v, :func:`pipeline.coverage_data.default_min_spread`).
-    curve : array or None
-        Best spread so far per simulation of the search (None for random runs).
-    n_simulations : int
-        Simulations spent (search plus replay).
-    method : str
-        How the runs were produced.
-    """
-
-    runs: list[np.ndarray]
-    steps: list[np.ndarray]
-    unit: list[np.ndarray]
-    spreads: np.ndarray
-    uniform_spread: float
-    curve: np.ndarray | None
-    n_simulations: int
-    method: str
-    extras: dict = field(default_factory=dict)
-
-    def subset(self, indices: Sequence[int]) -> CoverageData:
-        """The database of the runs ``indices`` only (e.g. the selected ones), in that order."""
-        pick = list(indices)
-        return CoverageData([self.runs[i] for i in pick], [self.steps[i] for i in pick],
-                            [self.unit[i] for i in pick], self.spreads[pick] if pick else self.spreads[:0],
-                            self.uniform_spread, self.curve, self.n_simulations, self.method, dict(self.extras))
-
-
-def uniform_spread(lower: np.ndarray, upper: np.ndarray, horizon: int) -> float:
-    """``V_H``: the expected spread of ``horizon`` samples uniform over the box ``[lower, upper]``.
-
-    ``lower``, ``upper`` are the bounds of the state deviations from the operating point; the
-    spread weighs each deviation by the inverse squared width (the Coverage env's V), and a
-    uniform deviation on ``[a, b]`` has ``E[x^2] = (a^2 + a b + b^2) / 3``.
-    """
-    a, b = np.asarray(lower, float), np.asarray(upper, float)
-    width = np.maximum(b - a, 1e-12)
-    return float(horizon * np.sum((a * a + a * b + b * b) / (3.0 * width ** 2)))
 
 
 def apply_envelope(envelope: Envelope, cfg: EnvelopeConfig) -> Envelope:

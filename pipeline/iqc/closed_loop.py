@@ -1,0 +1,65 @@
+"""The IQC analysis of a closed loop whose parameters are described by data (the paper's Section VI-4).
+
+The SLTV blocks get the ranges and rate bounds taken from the coverage data
+(:func:`pipeline.coverage_data.sltv_bounds`), the modelling error Delta_E enters as a norm-bounded
+block ``E`` from the loop's outputs to its inputs (:func:`pipeline.interconnect.add_error_block`)
+with the falsified bound beta, and the sensor-noise channels get the banded white noise IQC. The
+result is summarised as the study reports it (:meth:`pipeline.iqc.result.IQCResult.summary`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+from lftgym.lft import LFT
+from pipeline.interconnect import add_error_block
+from pipeline.iqc.analysis import analyze
+from pipeline.iqc.uncertainty import SLTV, BandedWhite, L2Gain, NormBounded
+
+
+def analyze_closed_loop(closed: LFT, bounds: dict, beta: float | None, *, white_channels: Sequence[int],
+                        rate_bounds: bool, basis_length: int, pole: float, nonlinear_error: bool, omega: float,
+                        poles: Sequence[float], solver: str, method: str, grid: int, max_rounds: int,
+                        eps: float) -> dict:
+    """gamma of the closed loop ``closed`` without (``beta`` None) or with the Delta_E block.
+
+    Parameters
+    ----------
+    closed : LFT
+        The closed loop from the disturbance d to the performance output, its Delta blocks named
+        as ``bounds``.
+    bounds : dict
+        Per block ``{"range": [lower, upper], "rate": r}`` (:func:`pipeline.coverage_data.sltv_bounds`).
+    beta : float or None
+        The Delta_E bound (eq. (14)); None: the analysis without Delta_E.
+    white_channels : sequence of int
+        Disturbance channels with the banded white noise IQC over ``[-omega, omega]`` with basis
+        poles ``poles`` (empty: no signal IQC).
+    rate_bounds, basis_length, pole : bool, int, float
+        Rate-bounded SLTV multipliers (False: D-G scalings) and their basis.
+    nonlinear_error : bool
+        Delta_E nonlinear (static multiplier) or LTI.
+    solver, method, grid, max_rounds, eps
+        As for :func:`pipeline.iqc.analysis.analyze`.
+
+    Returns
+    -------
+    dict
+        :meth:`~pipeline.iqc.result.IQCResult.summary` with the seconds of the analysis, ``beta``,
+        the Delta size and the number of states of the analysed LFT.
+    """
+    unc = {}
+    for name, b in bounds.items():
+        rate = b["rate"] if rate_bounds else None
+        unc[name] = SLTV(tuple(b["range"]), rate=rate, basis_length=basis_length, pole=pole)
+    lft = closed
+    if beta is not None:
+        lft = add_error_block(closed, "E")
+        unc["E"] = NormBounded(beta, nonlinear=nonlinear_error, shape=(closed.ny, closed.nu))
+    signals = [BandedWhite(channels=white_channels, omega=omega, poles=tuple(poles))] if white_channels else []
+    start = time.perf_counter()
+    outcome = analyze(lft, unc, L2Gain(), solver=solver, signals=signals, method=method, grid=grid,
+                      max_rounds=max_rounds, eps=eps).summary()
+    return {**outcome, "seconds": time.perf_counter() - start, "beta": beta, "delta_size": lft.size,
+            "n_states": lft.nx}
