@@ -17,8 +17,8 @@ import pytest
 
 from agents import benchmark, train
 from lftgym.systems.uas import flight
-from pipeline.study import command as study_cli
 from pipeline.cfnn import __main__ as cfnn_cli
+from pipeline.study import command as study_cli
 from pipeline.study.config import load_config
 
 trim = importlib.import_module("lftgym.systems.uas.trim")   # the package exports the function trim

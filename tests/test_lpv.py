@@ -9,8 +9,8 @@ from lftgym import ConfigError, Envelope
 from lftgym.systems.uas import eom, trim
 from pipeline.lft import block_lower_bounds, naive_size, realize
 from pipeline.lpv import LPVFactorization, _max_independent_sets, factorize
-from pipeline.study.lpv_study import run
 from pipeline.pnlss import PNLSS, PolynomialModel
+from pipeline.study.lpv_study import run
 
 NAMES = ("x1", "x2", "u")
 

@@ -16,9 +16,9 @@ from lftgym.errors import ConfigError
 from lftgym.linearize import linearize
 from lftgym.system import NonlinearSystem
 from lftgym.systems.small import SmallSystem
+from pipeline.iqc.hinf import hinf_norm
 from pipeline.study.command import main
 from pipeline.study.config import load_config
-from pipeline.iqc.hinf import hinf_norm
 from pipeline.study.report import write_report
 from pipeline.study.study import Study
 

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from pipeline.study.config import load_config
+from pipeline.study.findings import findings
 from pipeline.study.plots import plot_coverage, plot_gamma
-from pipeline.study.report import configuration, findings, write_report
+from pipeline.study.report import configuration, write_report
 from pipeline.study.results import delta_e_bound
 
 matplotlib.use("Agg")

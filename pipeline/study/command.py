@@ -87,8 +87,8 @@ def check_before_run(config: StudyConfig) -> None:
     LftgymError
         A ConfigError, TrimError or EnvelopeError naming what to change.
     """
-    from pipeline.study.cases import make_case
     from pipeline.structure import detect_structure
+    from pipeline.study.cases import make_case
     case = make_case(config)
     nonlinear = detect_structure(case.system, case.envelope, case.x0, case.u0,
                                  seed=config.pnlss.seed).nonlinear_variables()

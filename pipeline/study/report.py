@@ -4,10 +4,9 @@ Analogues of the paper's tables: I (CFNN losses per m with PCA beside, Delta siz
 II (the Delta_E bound per m for both error pairs: falsification against Monte Carlo at the same
 budget, with the runs that were not valid witnesses), III (IQC gamma with and without Delta_E per
 m), the sandwich (falsified lower bound of the nonlinear loop's gain against gamma), and the
-findings of the paper checked on this run's numbers: under ``findings`` in the JSON, each with
-``holds`` (true / false, or null when this run has too few numbers to check it), ``text`` (the
-sentence of report.md, with the reason where it does not hold) and the numbers behind it. Every
-number comes from the run's stages (computed or loaded from the cache); nothing is filled in.
+findings of the paper checked on this run's numbers (:mod:`pipeline.study.findings`, under
+``findings`` in the JSON). Every number comes from the run's stages (computed or loaded from the
+cache); nothing is filled in.
 
 The two error pairs of ``res["error_gain"][m]`` (see DESIGN.md, "The worst-case search"):
 ``"iqc"`` (the model loop is what the IQC analysis sees; its bound is the Delta_E of the IQC) and
@@ -21,15 +20,11 @@ from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from agents.base import jsonable
 from pipeline.study.config import StudyConfig, load_config
+from pipeline.study.findings import FINDING_NAMES, findings
 from pipeline.study.plots import write_plots
-from pipeline.study.results import bound, iqc_entry, pairs_of, sig4
-
-#: relative tolerance of the comparisons in the findings (solver accuracy)
-RTOL = 1e-6
+from pipeline.study.results import iqc_entry, ms_text, pairs_of, sig4
 
 #: the performance output the gains are measured on
 OUTPUT = "the performance output (x_bar on the UAS, y on a small system)"
@@ -61,19 +56,9 @@ GLOSSARY = (
 )
 
 
-def _judged(errors: dict) -> str:
-    """The pair findings (ii) and (iii) are judged on: "eom" where every m has it, else "iqc"."""
-    return "eom" if errors and all("eom" in e for e in errors.values()) else "iqc"
-
-
 def _s(v: Any) -> str:
     """Seconds to one decimal ("-" for a missing one)."""
     return "-" if v is None else f"{float(v):.1f}"
-
-
-def _ms(values) -> str:
-    values = list(values)
-    return "m = " + ", ".join(str(m) for m in values) if values else "no m"
 
 
 def _invalid_text(inv: dict | None) -> str:
@@ -84,183 +69,6 @@ def _invalid_text(inv: dict | None) -> str:
              (("left_envelope", "left H"), ("scheduling", "rho/mu out of the IQC bounds"),
               ("diverged", "diverged")) if inv.get(k, 0)]
     return f"{inv['total']}" + (f" ({', '.join(parts)})" if parts else "")
-
-
-# ---------------------------------------------------------------------------------------- findings
-def _finding_i(res: dict) -> dict:
-    rows = sorted(res["cfnn"], key=lambda r: r["m"])
-    t_l = {r["m"]: r["train_loss"] for r in rows}
-    listing = ", ".join(f"{sig4(r['train_loss'])} at m = {r['m']}" for r in rows)
-    if len(rows) < 2:
-        return {"holds": None, "T_L": t_l,
-                "reason": f"{len(rows)} reduced size(s) trained (the LPV model has l = "
-                          f"{len(res['lpv']['params'])}); two are needed",
-                "text": f"not checked: {len(rows)} reduced size(s) trained (l = {len(res['lpv']['params'])})"
-                        + (f"; T_L = {listing}" if rows else "")}
-    bad = [(a, b) for a, b in zip(rows, rows[1:]) if a["train_loss"] < b["train_loss"] * (1 - RTOL)]
-    if not bad:
-        return {"holds": True, "T_L": t_l, "text": f"holds: T_L = {listing}"}
-    why = "; ".join(f"T_L at m = {a['m']} ({sig4(a['train_loss'])}) is below T_L at m = {b['m']} "
-                    f"({sig4(b['train_loss'])})" for a, b in bad)
-    cut = [r["m"] for r in rows if r.get("stopped") in ("epochs", "time")]
-    reason = (f"the training at {_ms(cut)} ended at its epoch or time limit (cfnn.epochs, cfnn.max_seconds), "
-              "not by early stopping, so its loss is not the converged one"
-              if cut else "each training is one local optimum of eq. (13), from one seed")
-    return {"holds": False, "T_L": t_l, "reason": reason, "text": f"does not hold: {why}; {reason}"}
-
-
-def _finding_ii(res: dict) -> dict:
-    errors = res["error_gain"]
-    ms = sorted(errors)
-    pair = _judged(errors)
-    bounds = {m: bound(errors[m][pair]) for m in ms}
-    listing = ", ".join(f"{sig4(bounds[m])} at m = {m}" for m in ms)
-    if len(ms) < 2:
-        return {"holds": None, "bound": bounds, "reason": "fewer than two m", "text": "not checked: fewer than two m"}
-    bad = [(a, b) for a, b in zip(ms, ms[1:]) if bounds[a] < bounds[b] * (1 - RTOL)]
-    if not bad:
-        return {"holds": True, "bound": bounds, "pair": pair,
-                "text": f"holds ({pair} pair; the larger of the two searches' bounds): {listing}"}
-    budget = errors[ms[0]][pair]["budget"]
-    why = "; ".join(f"at m = {b} it is {sig4(bounds[b])}, above {sig4(bounds[a])} at m = {a}" for a, b in bad)
-    invalid = {m: errors[m][pair].get("agent_invalid", {}).get("total", 0) for m in ms}
-    reason = (f"each bound is the largest ratio found in {budget} simulations per search (a lower bound of "
-              "the true gain of Delta_E), so a search that falls short at the smaller m, or a true gain that "
-              "does not fall with m, gives this order")
-    if any(invalid.values()):
-        reason += f"; of the {budget} runs of {errors[ms[0]][pair]['agent']}, these were cut short at the edge of H " \
-                  "or of the scheduling bounds (counted only up to there): " + ", ".join(
-                      f"{invalid[m]} at m = {m}" for m in ms if invalid[m])
-    return {"holds": False, "bound": bounds, "pair": pair, "violations": [[a, b] for a, b in bad], "reason": reason,
-            "text": f"does not hold ({pair} pair; the larger of the two searches' bounds): {listing}; {why}; "
-                    f"{reason}"}
-
-
-def _finding_iii(res: dict) -> dict:
-    errors = res["error_gain"]
-    ms = sorted(errors)
-    pair = _judged(errors)
-    per_m = {m: {"falsification": errors[m][pair]["agent_bound"], "monte_carlo": errors[m][pair].get("mc_bound"),
-                 "budget": errors[m][pair]["budget"]} for m in ms}
-    iqc_pair = {m: {"falsification": errors[m]["iqc"]["agent_bound"],
-                    "monte_carlo": errors[m]["iqc"].get("mc_bound")} for m in ms}
-    agent = errors[ms[0]][pair]["agent"] if ms else None
-    out = {"per_m": per_m, "iqc_pair": iqc_pair, "agent": agent, "pair": pair}
-    with_mc = [m for m in ms if per_m[m]["monte_carlo"] is not None]
-    if not with_mc:
-        return {**out, "holds": None, "reason": "Monte Carlo did not run (error_gain.monte_carlo = false)",
-                "text": "not checked: Monte Carlo did not run (error_gain.monte_carlo = false)"}
-    lost = [m for m in with_mc if per_m[m]["falsification"] < per_m[m]["monte_carlo"] * (1 - RTOL)]
-    budget = per_m[with_mc[0]]["budget"]
-    listing = ", ".join(f"{sig4(per_m[m]['falsification'])} against {sig4(per_m[m]['monte_carlo'])} at m = {m}"
-                        for m in with_mc)
-    if not lost:
-        return {**out, "holds": True, "text": f"holds ({pair} pair, {budget} simulations each): {agent} "
-                                              f"against Monte Carlo: {listing}"}
-    worst = max(per_m[m]["monte_carlo"] / per_m[m]["falsification"] for m in lost
-                if per_m[m]["falsification"] > 0) if any(per_m[m]["falsification"] > 0 for m in lost) else None
-    late = [m for m in lost if _best_index(errors[m][pair].get("agent_curve")) >= 0.75 * budget]
-    reason = (f"Monte Carlo found the larger ratio at {_ms(lost)} in the same budget of {budget} simulations"
-              + (f", by up to {sig4(100 * (worst - 1))} %" if worst is not None else ""))
-    if late:
-        reason += (f"; {agent}'s best came in the last quarter of its budget at {_ms(late)} (still improving: "
-                   "the budget is too small for it)")
-    return {**out, "holds": False, "lost": lost, "reason": reason,
-            "text": f"does not hold ({pair} pair): {agent} against Monte Carlo: {listing}; {reason}"}
-
-
-def _best_index(curve) -> int:
-    """1-based simulation at which a best-so-far curve reached its final value (0 without a curve)."""
-    if not curve:
-        return 0
-    return int(np.argmax(np.asarray(curve, float) >= curve[-1])) + 1
-
-
-def _finding_iv(res: dict) -> dict:
-    ms = sorted(res["error_gain"])
-    gammas = {m: {"without": iqc_entry(res, m, "nominal")["gamma"], "with": iqc_entry(res, m, "error")["gamma"],
-                  "status_without": iqc_entry(res, m, "nominal")["status"], "status_with": iqc_entry(res, m, "error")["status"],
-                  "verified_without": iqc_entry(res, m, "nominal")["verified"],
-                  "verified_with": iqc_entry(res, m, "error")["verified"]} for m in ms}
-    both = [m for m in ms if gammas[m]["verified_with"] and gammas[m]["verified_without"]]
-    out = {"gamma": gammas, "checked_m": both}
-    unverified: dict[str, list[int]] = {}
-    for m in ms:
-        if m not in both:
-            pair = gammas[m]["status_with"], gammas[m]["status_without"]
-            unverified.setdefault(pair[0] if pair[0] == pair[1] else " / ".join(pair), []).append(m)
-    statuses = "; ".join(f"{_ms(v)}: {k}" for k, v in unverified.items())
-    if not both:
-        return {**out, "holds": None, "reason": "no m has both gammas verified",
-                "text": f"not checked: no m has both gammas verified (status with / without Delta_E: {statuses})"}
-    listing = ", ".join(f"{sig4(gammas[m]['with'])} against {sig4(gammas[m]['without'])} at m = {m}" for m in both)
-    rest = f"; without both gammas verified (status with / without Delta_E): {statuses}" if statuses else ""
-    bad = [m for m in both if gammas[m]["with"] < gammas[m]["without"] * (1 - RTOL)]
-    if not bad:
-        return {**out, "holds": True, "text": f"holds: gamma with Delta_E against without: {listing}{rest}"}
-    # only a raised gamma without Delta_E can put it above the one with: raising that one widens the gap
-    loose = [m for m in bad if iqc_entry(res, m, "nominal").get("above_grid_solution")]
-    tight = [m for m in bad if m not in loose]
-    parts = []
-    if loose:
-        optima = ", ".join(f"{sig4(iqc_entry(res, m, 'error').get('gamma_grid'))} against "
-                           f"{sig4(iqc_entry(res, m, 'nominal').get('gamma_grid'))} at m = {m}" for m in loose)
-        parts.append(f"at {_ms(loose)} the gamma without Delta_E was verified only above its grid solution "
-                     f"(Table III), so the two bounds are not equally tight; their grid solutions, with against "
-                     f"without: {optima}")
-    if tight:
-        parts.append("adding Delta_E only enlarges the uncertainty set, so a smaller gamma with it is a "
-                     f"solver accuracy problem at {_ms(tight)} (iqc.eps, iqc.grid)")
-    reason = "; ".join(parts)
-    return {**out, "holds": False, "reason": reason,
-            "text": f"does not hold: gamma with Delta_E against without: {listing}; {reason}{rest}"}
-
-
-def _finding_v(res: dict, gammas: dict) -> dict:
-    s = res["sandwich"]
-    gain = s["gain"]
-    ms = sorted(gammas)
-    upper = {m: gammas[m]["with"] for m in ms}
-    ratios = {m: gain / upper[m] for m in ms if gammas[m]["verified_with"] and upper[m]}
-    out = {"falsified_gain": gain, "gamma_with_error": upper, "ratio": ratios,
-           "violations": [m for m, r in ratios.items() if r > 1 + RTOL]}
-    if not ratios:
-        return {**out, "holds": None, "reason": "no gamma with Delta_E was verified",
-                "text": f"not checked: no gamma with Delta_E was verified (falsified lower bound {sig4(gain)})"}
-    listing = "; ".join(f"m = {m}: {sig4(gain)} <= gain <= {sig4(upper[m])} (ratio {sig4(r)}, gap a factor "
-                        f"{sig4(1 / r) if r > 0 else '-'})" for m, r in ratios.items())
-    if not out["violations"]:
-        return {**out, "holds": True,
-                "text": f"holds: {listing}. The true gain lies between the two: the gap is what this run "
-                        "cannot resolve (a search that has not found the worst disturbance, a conservative "
-                        "IQC bound, or both)"}
-    reason = (f"the falsified gain exceeds gamma at {_ms(out['violations'])}: the model with Delta_E does not "
-              "cover the nonlinear loop there; the Delta_E bound it was given is itself a falsified lower bound "
-              "and may be too small")
-    return {**out, "holds": False, "reason": reason, "text": f"does not hold: {listing}; {reason}"}
-
-
-def findings(res: dict) -> dict[str, dict]:
-    """The paper's findings (i)-(v) checked on the results of a run.
-
-    Each entry: ``holds`` (True, False or None when not checkable), ``text`` (the sentence of the
-    report), ``reason`` where it does not hold or is not checked, and the numbers behind it.
-    """
-    out = {"i_training_loss_grows_as_m_shrinks": _finding_i(res),
-           "ii_error_bound_shrinks_as_m_grows": _finding_ii(res),
-           "iii_falsification_beats_monte_carlo": _finding_iii(res),
-           "iv_gamma_with_error_at_least_without": _finding_iv(res)}
-    out["v_sandwich_falsified_gain_below_gamma"] = _finding_v(res, out["iv_gamma_with_error_at_least_without"]["gamma"])
-    return out
-
-
-FINDING_NAMES = {"i_training_loss_grows_as_m_shrinks": "(i) T_L grows as m shrinks",
-                 "ii_error_bound_shrinks_as_m_grows": "(ii) the Delta_E bound shrinks as m grows",
-                 "iii_falsification_beats_monte_carlo": "(iii) falsification's bound >= Monte Carlo's at "
-                                                        "equal budget",
-                 "iv_gamma_with_error_at_least_without": "(iv) gamma with Delta_E >= gamma without",
-                 "v_sandwich_falsified_gain_below_gamma": "(v) falsified lower bound of the nonlinear loop's "
-                                                          "gain <= gamma with Delta_E"}
 
 
 # ---------------------------------------------------------------------------------------- markdown
@@ -357,7 +165,7 @@ def _markdown(res: dict, found: dict, plots: list[str], run: dict, config: Study
 def _not_chosen(config: StudyConfig, chosen: list[int]) -> str:
     """The sentence for the m of ``iqc.ms`` that were not chosen (hence not analysed), if any."""
     missing = sorted(set(config.iqc.ms or ()) - set(chosen))
-    return (f" iqc.ms also names {_ms(missing)}, not among the chosen m: not analysed." if missing else "")
+    return (f" iqc.ms also names {ms_text(missing)}, not among the chosen m: not analysed." if missing else "")
 
 
 def _table_ii(res: dict) -> list[str]:

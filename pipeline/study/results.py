@@ -1,5 +1,6 @@
 """Reading a study's results (the dict of :meth:`pipeline.study.study.Study.run`): its error pairs, their
-Delta_E bounds and the IQC entries, and the number format the report and the plots share.
+Delta_E bounds and the IQC entries, and the formats of numbers and of lists of m that the report,
+the findings and the plots share.
 """
 
 from __future__ import annotations
@@ -49,3 +50,9 @@ def sig4(v: Any) -> str:
     if isinstance(v, (int, np.integer)):
         return str(int(v))
     return format(float(v), ".4g")
+
+
+def ms_text(values) -> str:
+    """``m = 1, 2`` (``no m`` for none)."""
+    values = list(values)
+    return "m = " + ", ".join(str(m) for m in values) if values else "no m"
