@@ -10,7 +10,10 @@ errors ``e_p`` (along-track, cross-track, down, in the reference's path frame). 
 is ``s = [x (12), a (4), xi (3)]``, the exogenous input the body-axis gust ``w`` (scaled by the
 light-turbulence sigmas), and the performance output ``z`` weights the state errors, the
 integrals and the commands (:data:`DEFAULT_WEIGHTS`). :class:`~lftgym.control.HinfStateFeedback`
-gives ``c = K s``.
+gives ``c = K s``: the central controller of the game Riccati equation at a level 20 % above the
+optimum, exact to rounding (no SDP solver in the loop) and certified by the bounded real lemma. The
+plant has ``D11 = 0`` and ``D12' C1 = 0`` (state and command weights on separate outputs), and
+``D12' D12 = 16 I`` with the default weights; the synthesis does not rely on any of it.
 
 Implementation: the actuator positions are not measured, so the controller runs its own copy of
 the (unsaturated) actuator lags, driven by its own commands. The controller is thus the discrete
@@ -32,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lftgym.control.hinf import HinfStateFeedback
+from lftgym.control.riccati import HinfStateFeedback
 from lftgym.errors import ConfigError
 from lftgym.linearize import jacobian, linearize
 from lftgym.statespace import StateSpace, zoh
@@ -88,7 +91,10 @@ class TrackingController:
     gain : array (4, 19)
         State-feedback gain on ``[x (12), a (4), xi (3)]``.
     gamma : float
-        Certified H-infinity level of the design loop (gust to weighted errors).
+        H-infinity level of the design loop (gust to weighted errors): the design level
+        ``(1 + gamma_margin) gamma_opt``, certified for the gain.
+    gamma_opt : float
+        Optimal state-feedback level of the design plant (bisection to 1e-9 relative).
     design_loop : StateSpace
         The closed design loop (for the record).
     dt : float
@@ -103,6 +109,7 @@ class TrackingController:
     trim_controls: np.ndarray
     gain: np.ndarray
     gamma: float
+    gamma_opt: float
     design_loop: StateSpace
     dt: float
     airspeed: float
@@ -156,8 +163,7 @@ def design_plant(condition: Trim, actuators: Actuators, dt: float, weights: dict
 
 def design_controller(*, airspeed: float = 25.0, dt: float = 0.02, actuators: Actuators | None = None,
                       weights: dict[str, float] | None = None, gust_intensity: str = "light",
-                      gamma_margin: float = 0.2, pole_radius: float | None = None,
-                      solver: str = "CLARABEL") -> TrackingController:
+                      gamma_margin: float = 0.2) -> TrackingController:
     """Design the H-infinity tracking controller on the linearised, discretised aircraft at trim.
 
     Parameters
@@ -171,13 +177,13 @@ def design_controller(*, airspeed: float = 25.0, dt: float = 0.02, actuators: Ac
         Overrides of :data:`DEFAULT_WEIGHTS`.
     gust_intensity : str
         Dryden intensity whose sigmas scale the design disturbance.
-    gamma_margin, pole_radius, solver
-        Passed to :class:`~lftgym.control.HinfStateFeedback`.
+    gamma_margin : float
+        Design level relative to the optimum, passed to :class:`~lftgym.control.HinfStateFeedback`.
 
     Raises
     ------
     SynthesisError
-        If the LMIs are infeasible or not solved (the message names the solver status).
+        If no stabilising design exists or the design fails its certificate (the message says which).
     """
     if not (np.isfinite(dt) and dt > 0):
         raise ConfigError(f"the sample time must be positive, got {dt!r}")
@@ -189,8 +195,7 @@ def design_controller(*, airspeed: float = 25.0, dt: float = 0.02, actuators: Ac
         merged[key] = float(value)
     condition = trim(airspeed)
     plant = design_plant(condition, actuators, dt, merged, dryden_params(gust_intensity).sigmas)
-    synth = HinfStateFeedback(gamma_margin=gamma_margin, pole_radius=pole_radius, solver=solver)
-    synth.fit(plant, 4)
+    synth = HinfStateFeedback(gamma_margin=gamma_margin).fit(plant, 4)
     K = synth.K_
     Kx, Ka, Ki = K[:, :12], K[:, 12:16], K[:, 16:]
     act = actuators.linear(dt)
@@ -200,7 +205,7 @@ def design_controller(*, airspeed: float = 25.0, dt: float = 0.02, actuators: Ac
     B = np.vstack([act.B @ Kx, dt * T])
     system = StateSpace(A, B, np.hstack([Ka, Ki]), Kx, dt)
     return TrackingController(system=system, trim_controls=np.array(condition.controls), gain=K,
-                              gamma=synth.gamma_, design_loop=synth.closed_loop_, dt=float(dt),
+                              gamma=synth.gamma_, gamma_opt=synth.gamma_opt_, design_loop=synth.closed_loop_, dt=float(dt),
                               airspeed=float(airspeed), weights=merged)
 
 
