@@ -76,7 +76,10 @@ def test_batched_rollouts_on_a_falsification_env():
     assert (result.n_training_simulations, result.n_search_simulations) == (6, 5)
     params = np.array([e.params for e in result.evaluations])
     np.testing.assert_allclose(env.unwrapped.evaluate(params), result.objectives, rtol=1e-12)
-    np.testing.assert_array_equal(params[6], params[7])  # two deterministic rollouts
+    # Two deterministic rollouts: the same policy from the same start. Rows of one batch need not
+    # round alike in torch's float32 layers (two identical observation rows gave actions 4.7e-10
+    # apart, with activations of order 1 and float32's 6e-8); a stochastic pair is ~1 apart (std 1).
+    np.testing.assert_allclose(params[6], params[7], rtol=0, atol=1e-6)
     assert len({tuple(p) for p in params[8:]}) == 3
     obs, _ = env.reset()  # the batched rows saw the observations that step gives
     for k in range(2):

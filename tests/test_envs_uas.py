@@ -91,14 +91,16 @@ def test_uas_every_parameter_has_an_effect(kind):
 
 def test_uas_run_counts_up_to_where_it_leaves_the_envelope(loops):
     # a large pitch-attitude sensor error drives the reference out of H: the ratio is that of the
-    # samples before
+    # samples before. Ramped to 500 sigma, the flight variables reach 2.0 to 2.2 half-widths from
+    # H's centre (with this controller and the two earlier SDP designs); 200 sigma reached 0.96 to
+    # 1.34, a verdict that depended on the machine. The 5 sigma run stays within 0.18 of them.
     reference = loops[0]
-    env = ErrorGain(kind="gain", signals={"noise_theta": (-200.0, 200.0)}, n_segments=4, segment_steps=25)
+    env = ErrorGain(kind="gain", signals={"noise_theta": (-500.0, 500.0)}, n_segments=4, segment_steps=25)
     values, infos = env.evaluate(np.array([[1.0, 1.0, 1.0, 1.0], [0.01, 0.01, 0.01, 0.01]]), return_info=True)
     assert infos[0]["invalid"] == "left_envelope" and infos[0]["segment"] < 4
     assert infos[1]["invalid"] is None and infos[1]["segment"] == 4
     d = np.zeros((1, 100, 18))
-    d[0, :, 13] = np.interp(np.arange(100) / 25.0, np.arange(5), [0.0, 200.0, 200.0, 200.0, 200.0])
+    d[0, :, 13] = np.interp(np.arange(100) / 25.0, np.arange(5), [0.0, 500.0, 500.0, 500.0, 500.0])
     _, seg = reference.advance(reference.initial_state(1), steps=100, fpa=reference.trim.flight_path_angle,
                                heading=0.0, steady_wind=d[..., :3], turbulence_noise=d[..., 3:6],
                                sensor_noise=d[..., 6:])
@@ -250,11 +252,14 @@ def test_exact_gain_of_the_linear_loop_in_the_uas_parametrisation(loops):
 
 
 def test_uas_rows_do_not_depend_on_the_rest_of_the_batch():
-    # a row that leaves H early makes the others run as a subset; their values must not change
+    # a row that leaves H early makes the others run as a subset; their values must not change.
+    # In a box 10 times the default, the first row's flight variables reach 1.46 to 1.56
+    # half-widths from H's centre (this controller and the two earlier SDP designs; 5 times reached
+    # 1.03 to 1.25), the second row's at most 0.18.
     short = dict(n_segments=3, segment_steps=10)
-    wide = {n: (5 * lo, 5 * hi) for n, (lo, hi) in ErrorGain(**short).pair.default_bounds.items()}
+    wide = {n: (10 * lo, 10 * hi) for n, (lo, hi) in ErrorGain(**short).pair.default_bounds.items()}
     env = ErrorGain(kind="iqc", signals=wide, **short)
-    p = np.random.default_rng(0).uniform(-1, 1, (2, env.param_dim)) * np.array([[1.0], [0.2]])
+    p = np.random.default_rng(0).uniform(-1, 1, (2, env.param_dim)) * np.array([[1.0], [0.1]])
     _, infos = env.evaluate(p, return_info=True)
     assert infos[0]["invalid"] == "left_envelope" and infos[1]["invalid"] is None
     assert env.evaluate(p)[1] == pytest.approx(env.evaluate(p[1])[0], rel=1e-12)

@@ -159,10 +159,11 @@ def test_envs_without_an_adjoint_are_refused_in_one_line():
 
 @pytest.fixture(scope="module")
 def uas_envs():
-    """Short UAS envs whose box is 5 times the default, so that a random input leaves H."""
+    """Short UAS envs whose box is 10 times the default, so that a random input leaves H (by 0.46
+    half-widths and more; 5 times left by 0.03 with one controller: a knife edge)."""
     short = {"n_segments": 3, "segment_steps": 10}
     bounds = ErrorGain(pair="uas", **short).pair.default_bounds
-    wide = {n: (5.0 * lo, 5.0 * hi) for n, (lo, hi) in bounds.items()}
+    wide = {n: (10.0 * lo, 10.0 * hi) for n, (lo, hi) in bounds.items()}
     return {kind: ErrorGain(pair="uas", kind=kind, signals=wide, **short) for kind in ("iqc", "gain")}
 
 
@@ -172,7 +173,7 @@ def test_uas_gradient_matches_central_differences_and_the_env(kind, uas_envs):
     constraint: the first row leaves H (its objective and gradient are those of its prefix)."""
     env = uas_envs[kind]
     rng = np.random.default_rng(0)
-    p = rng.uniform(-1, 1, (2, env.param_dim)) * np.array([[1.0], [0.2]])
+    p = rng.uniform(-1, 1, (2, env.param_dim)) * np.array([[1.0], [0.1]])
     traj = simulate(env, p)
     objectives, gradients = evaluate_gradient(env, p)
     for i in range(2):        # one row at a time: the env's batched evaluate is checked elsewhere
