@@ -109,8 +109,9 @@ def test_riccati_optimum_matches_the_lmi(seed, general):
     # The LMI's level is certified for the gain it returned, so it is >= the optimum, and the
     # bisection's level is within rtol = 1e-9 above the optimum: one-sided to rounding.
     assert synth.gamma_opt_ <= lmi * (1 + 2e-9)
-    # Clarabel stops at relative gaps of 1e-8 (2e-8 apart seen here): 1e-6 leaves room for versions.
-    assert synth.gamma_opt_ == pytest.approx(lmi, rel=1e-6)
+    # The LMI's optimum is ill-conditioned (its Q degenerates there): the certified level was 2e-8
+    # above with Clarabel 0.11.1 and 1.4e-6 above with 0.7.0, the lowest version pyproject allows.
+    assert synth.gamma_opt_ == pytest.approx(lmi, rel=1e-5)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
