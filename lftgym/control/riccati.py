@@ -192,8 +192,9 @@ def certify_state_feedback(plant: FeedbackPlant, K: np.ndarray, gamma: float) ->
 
         [Acl B1; Ccl D11]' diag(X, I) [Acl B1; Ccl D11] - diag(X, gamma^2 I)
 
-    negative definite (by :data:`CERTIFICATE_RTOL` of its norm); this is the bounded real lemma's
-    LMI at ``X^-1``, congruent to it and better scaled. ``X`` is the bounded-real Riccati solution
+    negative definite (by :data:`CERTIFICATE_RTOL` of its norm): by Schur complements, the same
+    condition as the bounded real lemma's LMI (:func:`~lftgym.control.lmi.brl_matrix`) at
+    ``Q = gamma X^-1``, and better scaled. ``X`` is the bounded-real Riccati solution
     of the loop with the outputs ``sqrt(eps) x`` added, ``eps = (gamma^2 - nu^2) / (2 g^2)`` with
     ``g`` the norm from ``w`` to ``x``: that loop's norm stays below ``gamma``, and its ``eps I``
     makes the inequality strict (the construction in the proof of the strict bounded real lemma).
