@@ -6,8 +6,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from lftgym._checks import as_finite_array
-from lftgym.errors import EnvelopeError
+from lftgym._checks import as_finite_array, check_number
+from lftgym.errors import ConfigError, EnvelopeError
 
 
 class Envelope:
@@ -23,15 +23,19 @@ class Envelope:
     """
 
     def __init__(self, bounds: Mapping[str, Sequence[float]]) -> None:
+        if not isinstance(bounds, Mapping):
+            raise EnvelopeError(f"an envelope is built from a mapping name -> (lower, upper), got "
+                                f"{type(bounds).__name__} {bounds!r:.40}")
         if not bounds:
             raise EnvelopeError("an envelope needs at least one variable")
         names, lower, upper = [], [], []
         for name, pair in bounds.items():
-            if len(pair) != 2:
+            if isinstance(pair, (str, bytes)) or not isinstance(pair, Sequence | np.ndarray) or len(pair) != 2:
                 raise EnvelopeError(f"bounds of {name!r} must be a (lower, upper) pair, got {pair!r}")
-            lo, hi = float(pair[0]), float(pair[1])
-            if not (np.isfinite(lo) and np.isfinite(hi)):
-                raise EnvelopeError(f"bounds of {name!r} must be finite, got ({lo}, {hi})")
+            try:
+                lo, hi = (check_number(v, f"the {side} bound of {name!r}") for v, side in zip(pair, ("lower", "upper")))
+            except ConfigError as exc:
+                raise EnvelopeError(str(exc)) from exc
             if lo > hi:
                 raise EnvelopeError(f"lower bound {lo} of {name!r} exceeds its upper bound {hi}; "
                                     "swap them")

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from lftgym._checks import as_finite_array
+from lftgym._checks import as_finite_array, check_integer, check_number
 from lftgym.errors import ShapeError
 
 
@@ -31,10 +31,11 @@ class LFT:
 
     def __init__(self, G, nx: int, blocks: Mapping[str, int], nu: int, ny: int,
                  dt: float | None = None) -> None:
-        self.block_sizes = {str(k): int(v) for k, v in blocks.items()}
-        if any(v < 0 for v in self.block_sizes.values()):
-            raise ShapeError(f"block sizes must be non-negative, got {self.block_sizes}")
-        self.nx, self.nu, self.ny, self.dt = int(nx), int(nu), int(ny), dt
+        if not isinstance(blocks, Mapping):
+            raise ShapeError(f"blocks must map each Delta block's name to its size, got {type(blocks).__name__}")
+        self.block_sizes = {str(k): check_integer(v, f"the size of block {k!r}", low=0) for k, v in blocks.items()}
+        self.nx, self.nu, self.ny = (check_integer(v, name, low=0) for v, name in ((nx, "nx"), (nu, "nu"), (ny, "ny")))
+        self.dt = None if dt is None else check_number(dt, "dt", low=0.0, open_low=True)
         nw = self.size
         G = as_finite_array(G, "G", ndim=2)
         if G.shape != (self.nx + nw + self.ny, self.nx + nw + self.nu):

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from lftgym._checks import as_finite_array
+from lftgym._checks import as_finite_array, check_number
 from lftgym.errors import ShapeError
 
 
@@ -71,6 +71,9 @@ class StateSpace:
                              f"C {C.shape}, D {D.shape}")
         for name, m in (("A", A), ("B", B), ("C", C), ("D", D)):
             object.__setattr__(self, name, m)
+        if self.dt is not None:
+            object.__setattr__(self, "dt", check_number(self.dt, "dt (the sample time; None: continuous)",
+                                                        low=0.0, open_low=True))
 
     @property
     def n(self) -> int:

@@ -45,6 +45,7 @@ objective of the searched parameters).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
@@ -53,6 +54,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from lftgym._checks import check_integer, check_keywords, check_seed
 from lftgym.envs.signals import SignalSet
 from lftgym.errors import ConfigError, ShapeError
 
@@ -321,19 +323,32 @@ class FalsificationEnv(gym.Env[np.ndarray, np.ndarray], ABC):
 
     metadata = {"render_modes": []}
 
+    def __init_subclass__(cls, **kwargs) -> None:
+        """Each subclass's constructor refuses unknown keywords with a :class:`ConfigError` that
+        lists the accepted ones (``gym.make`` passes its keywords straight through)."""
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            return
+
+        @functools.wraps(init)
+        def checked(self, *args, **kw) -> None:
+            check_keywords(init, kw, f"{cls.__name__} (lftgym.envs)")
+            init(self, *args, **kw)
+
+        cls.__init__ = checked
+
     def __init__(self, *, signals: SignalSet, n_segments: int, obs_state_dim: int, n_norms: int,
                  noise_seed: int | None = 0, collect_samples: bool = False) -> None:
-        if int(n_segments) < 1:
-            raise ConfigError(f"n_segments must be at least 1, got {n_segments}")
         self.signals = signals
-        self.n_segments = int(n_segments)
+        self.n_segments = check_integer(n_segments, "n_segments", low=1)
         self.segment_steps = signals.segment_steps
         self.horizon = self.n_segments * self.segment_steps
         self.action_dim = signals.action_dim
         #: which entries of the concatenated actions are parameters (run constants appear once)
         self.live = signals.live_entries(self.n_segments)
         self.param_dim = int(self.live.sum())
-        self.noise_seed = noise_seed
+        self.noise_seed = check_seed(noise_seed, "noise_seed")
         self.collect_samples = collect_samples
         self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
         obs_dim = int(obs_state_dim) + 1 + int(n_norms)
@@ -371,8 +386,8 @@ class FalsificationEnv(gym.Env[np.ndarray, np.ndarray], ABC):
     # ---- black box ------------------------------------------------------------------------
     def rollout(self, batch: int, *, seed: int | None = None, collect: bool = False) -> Rollout:
         """A fresh batch of runs whose noise comes from ``default_rng(seed or noise_seed)``."""
-        rng = np.random.default_rng(self.noise_seed if seed is None else seed)
-        return Rollout(self, int(batch), self._draw_noise(rng), collect)
+        rng = np.random.default_rng(self.noise_seed if seed is None else check_seed(seed))
+        return Rollout(self, check_integer(batch, "batch", low=1), self._draw_noise(rng), collect)
 
     def evaluate(self, params, *, seed: int | None = None, return_info: bool = False):
         """Objectives of a batch of flat parameter vectors, run open loop in one simulation.
@@ -422,7 +437,7 @@ class FalsificationEnv(gym.Env[np.ndarray, np.ndarray], ABC):
 
     # ---- gymnasium API --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=check_seed(seed))
         if seed is not None:
             self.noise_seed = int(seed)
         self._rollout = self.rollout(1, collect=self.collect_samples)

@@ -6,6 +6,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from lftgym._checks import check_names, check_number
+from lftgym.envelope import Envelope
 from lftgym.envs.base import FalsificationEnv, SegmentResult
 from lftgym.envs.uas_pair import (UAS_BOUNDS, UAS_SIGNALS, uas_absolute, uas_advance, uas_default_envelope,
                                   uas_draw_noise, uas_envelope_columns)
@@ -117,15 +119,23 @@ class Coverage(FalsificationEnv):
                  interpolation: str = "linear", mirror: bool = False, noise_seed: int | None = 0) -> None:
         from lftgym.systems.uas.closed_loop import ClosedLoop
         from lftgym.systems.uas.eom import STATE_NAMES
+        # the cheap checks before the closed loop (and its trim) is built
+        if envelope is not None and not isinstance(envelope, Envelope):
+            raise ConfigError(f"envelope must be an lftgym.Envelope over UAS states and inputs (or None for "
+                              f"the default), got {type(envelope).__name__} {envelope!r:.40}")
+        check_number(airspeed, "airspeed", low=0.0, open_low=True)
+        check_number(dt, "dt", low=0.0, open_low=True)
+        initial_fraction = check_number(initial_fraction, "initial_fraction", low=0.0, high=1.0)
+        initial_states = check_names(initial_states, "initial_states")
+        unknown = [s for s in initial_states if s not in STATE_NAMES]
+        if unknown:
+            raise ConfigError(f"unknown initial state(s) {unknown}; the UAS states are {list(STATE_NAMES)}")
+        if not isinstance(mirror, bool):
+            raise ConfigError(f"mirror must be True or False, got {type(mirror).__name__} {mirror!r}")
         self.loop = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence)
         self.envelope = uas_default_envelope() if envelope is None else envelope
         self._cols = uas_envelope_columns(self.envelope)
         self._states = self._cols < 12
-        unknown = [s for s in initial_states if s not in STATE_NAMES]
-        if unknown:
-            raise ConfigError(f"unknown initial state(s) {unknown}; the UAS states are {list(STATE_NAMES)}")
-        if not 0.0 <= initial_fraction <= 1.0:
-            raise ConfigError(f"initial_fraction must lie in [0, 1], got {initial_fraction}")
         trim = self.loop.trim.x
         bounds = self.envelope.bounds()
         defaults = {}
@@ -137,11 +147,11 @@ class Coverage(FalsificationEnv):
             else:
                 defaults[f"x0_{name}"] = (-initial_fraction, initial_fraction)
         defaults.update(coverage_bounds(self.envelope, self.loop.trim))
-        self.mirror = bool(mirror)
+        self.mirror = mirror
         self._lateral = [STATE_NAMES.index(n) for n in LATERAL_STATES]
         allowed = tuple(f"x0_{s}" for s in STATE_NAMES) + UAS_SIGNALS + ("turn_rate",)
         constants = tuple(n for n in allowed if n.startswith("x0_")) + ("wind_n", "wind_e", "wind_d")
-        chosen = defaults if signals is None else dict(signals)
+        chosen = defaults if signals is None else signals
         if "heading" in chosen and "turn_rate" in chosen:
             raise ConfigError("search either the heading or the turn rate of the reference, not both")
         signal_set = SignalSet.from_bounds(

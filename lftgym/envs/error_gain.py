@@ -6,10 +6,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from lftgym._checks import check_choice, check_integer, check_keywords, check_seed
+from lftgym.envelope import Envelope
 from lftgym.envs.base import FalsificationEnv, SegmentResult
 from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair
 from lftgym.envs.uas_pair import UASPair
-from lftgym.envs.signals import SignalSet
+from lftgym.envs.signals import INTERPOLATIONS, SignalSet
 from lftgym.errors import ConfigError
 from lftgym.systems import small
 
@@ -17,15 +19,30 @@ from lftgym.systems import small
 MIN_INPUT_ENERGY = 1e-300
 
 
+#: the pair kinds of :func:`make_pair`
+PAIRS = ("uas", "lti", "small")
+
+
 def make_pair(pair: str | ErrorPair, **kwargs) -> ErrorPair:
-    """Build a pair from its kind and keyword arguments (see :class:`ErrorGain`)."""
+    """Build a pair from its kind and keyword arguments (see :class:`ErrorGain`).
+
+    Unknown keywords and an envelope that is not an :class:`~lftgym.envelope.Envelope` raise
+    :class:`ConfigError` here, before the pair is built.
+    """
     if isinstance(pair, ErrorPair):
         if kwargs:
             raise ConfigError(f"options {sorted(kwargs)} apply to a pair kind, not to a pair object")
         return pair
+    if not isinstance(pair, str) or pair not in PAIRS:
+        raise ConfigError(f"unknown pair {pair!r:.40}; use 'uas', 'lti', 'small' or an ErrorPair")
+    envelope = kwargs.get("envelope")
+    if envelope is not None and not isinstance(envelope, Envelope):
+        raise ConfigError(f"envelope must be an lftgym.Envelope (or None for the default), got "
+                          f"{type(envelope).__name__} {envelope!r:.40}")
     if pair == "lti":
         if "reference" not in kwargs or "model" not in kwargs:
             raise ConfigError("pair='lti' needs reference=(A, B, C, D) and model=(A, B, C, D)")
+        check_keywords(LTIPair, kwargs, "the 'lti' pair")
         return LTIPair(kwargs.pop("reference"), kwargs.pop("model"), **kwargs)
     if pair == "small":
         system = kwargs.pop("system", "pendulum")
@@ -34,10 +51,10 @@ def make_pair(pair: str | ErrorPair, **kwargs) -> ErrorPair:
             if system not in makers:
                 raise ConfigError(f"unknown small system {system!r}; use one of {sorted(makers)}")
             system = makers[system]()
+        check_keywords(SmallSystemPair, kwargs, "the 'small' pair")
         return SmallSystemPair(system, **kwargs)
-    if pair == "uas":
-        return UASPair(**kwargs)
-    raise ConfigError(f"unknown pair {pair!r}; use 'uas', 'lti', 'small' or an ErrorPair")
+    check_keywords(UASPair, kwargs, "the 'uas' pair")
+    return UASPair(**kwargs)
 
 
 class ErrorGain(FalsificationEnv):
@@ -107,11 +124,19 @@ class ErrorGain(FalsificationEnv):
                  segment_steps: int | None = None,
                  signals: Mapping[str, Sequence[float]] | None = None, points: int = 1,
                  interpolation: str | None = None, noise_seed: int | None = 0, **pair_kwargs) -> None:
+        # the env's own settings first: they are cheap to check, the UAS pair is not to build
+        for name, value in (("n_segments", n_segments), ("segment_steps", segment_steps)):
+            if value is not None:
+                check_integer(value, name, low=1)
+        check_integer(points, "points", low=1)
+        check_seed(noise_seed, "noise_seed")
+        if interpolation is not None:
+            check_choice(interpolation, "interpolation", INTERPOLATIONS)
         self.pair = make_pair(pair, **pair_kwargs)
         default_segments, default_steps = getattr(self.pair, "default_segmentation", (10, 25))
         n_segments = default_segments if n_segments is None else n_segments
         segment_steps = default_steps if segment_steps is None else segment_steps
-        bounds = dict(self.pair.default_bounds if signals is None else signals)
+        bounds = self.pair.default_bounds if signals is None else signals
         signal_set = SignalSet.from_bounds(bounds, allowed=self.pair.signal_names,
                                            initial=self.pair.initial_values,
                                            constant=self.pair.constant_signals,

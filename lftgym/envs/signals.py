@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lftgym._checks import check_choice, check_integer, check_number
 from lftgym.errors import ConfigError
 
 INTERPOLATIONS = ("hold", "linear")
@@ -49,13 +50,15 @@ class Signal:
     constant: bool = False
 
     def __post_init__(self) -> None:
-        lo, hi = float(self.lower), float(self.upper)
-        if not (np.isfinite(lo) and np.isfinite(hi)):
-            raise ConfigError(f"bounds of signal {self.name!r} must be finite, got ({lo}, {hi})")
+        lo = check_number(self.lower, f"the lower bound of signal {self.name!r}")
+        hi = check_number(self.upper, f"the upper bound of signal {self.name!r}")
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
         if lo > hi:
             raise ConfigError(f"signal {self.name!r}: lower bound {lo} exceeds upper bound {hi}; "
                               "pass (lower, upper) with lower <= upper")
-        if self.initial is not None and not lo <= float(self.initial) <= hi:
+        if self.initial is not None and not lo <= check_number(self.initial, f"the initial value of "
+                                                               f"signal {self.name!r}") <= hi:
             raise ConfigError(f"signal {self.name!r}: initial value {self.initial} lies outside "
                               f"its bounds [{lo}, {hi}]")
 
@@ -88,10 +91,10 @@ class SignalSet:
         names = [s.name for s in self.signals]
         if len(set(names)) != len(names):
             raise ConfigError(f"duplicate signal names in {names}")
-        if interpolation not in INTERPOLATIONS:
-            raise ConfigError(f"unknown interpolation {interpolation!r}; use one of {INTERPOLATIONS}")
-        self.segment_steps, self.points = int(segment_steps), int(points)
-        if self.segment_steps < 1 or self.points < 1 or self.segment_steps % self.points:
+        check_choice(interpolation, "interpolation", INTERPOLATIONS)
+        self.segment_steps = check_integer(segment_steps, "segment_steps", low=1)
+        self.points = check_integer(points, "points", low=1)
+        if self.segment_steps % self.points:
             raise ConfigError(f"segment_steps ({segment_steps}) must be a positive multiple of the "
                               f"number of control points per segment ({points})")
         self.interpolation = interpolation
@@ -106,6 +109,9 @@ class SignalSet:
                     **kwargs) -> SignalSet:
         """Build from a mapping name -> (lower, upper), checking the names against ``allowed``;
         ``initial`` gives start values and ``constant`` the names of run constants."""
+        if not isinstance(bounds, Mapping):
+            raise ConfigError(f"signals must be a mapping name -> (lower, upper) of the signals "
+                              f"{list(allowed)}, got {type(bounds).__name__} {bounds!r:.60}")
         unknown = [n for n in bounds if n not in allowed]
         if unknown:
             raise ConfigError(f"unknown signal name(s) {unknown}; this environment accepts "
@@ -113,9 +119,9 @@ class SignalSet:
         initial = dict(initial or {})
         signals = []
         for name, pair in bounds.items():
-            if len(pair) != 2:
+            if isinstance(pair, (str, bytes)) or not isinstance(pair, Sequence | np.ndarray) or len(pair) != 2:
                 raise ConfigError(f"bounds of signal {name!r} must be a (lower, upper) pair, got {pair!r}")
-            signals.append(Signal(name, float(pair[0]), float(pair[1]), initial.get(name), name in constant))
+            signals.append(Signal(name, pair[0], pair[1], initial.get(name), name in constant))
         return cls(signals, **kwargs)
 
     @property
