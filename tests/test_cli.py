@@ -110,7 +110,7 @@ def test_cfnn_m_out_of_range_fails_before_the_flights(tmp_path, monkeypatch, cap
 
 @pytest.mark.parametrize("toml, words", [
     ("[iqc]\nms = [0, 99]\n", ("iqc.ms [99]", "l <= 9")),
-    ("[iqc]\nms = [0, -1]\n", ("iqc.ms [-1]",)),
+    ("[iqc]\nms = [0, -1]\n", ("iqc.ms[1]", "-1")),
     ("[coverage]\nbudget = -4\n", ("coverage.budget", "-4")),
     ("[error_gain]\nbudget = 0\n", ("error_gain.budget",)),
     ("[cfnn]\nms = [9]\n", ("cfnn.ms [9]", "below l")),

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from lftgym.envelope import Envelope
-from lftgym.errors import ConfigError
+from lftgym.errors import ConfigError, SolverError
 from lftgym.linearize import linearize
 from lftgym.system import NonlinearSystem
 from lftgym.systems.small import SmallSystem
@@ -148,18 +148,23 @@ def test_print_config_is_valid_toml_with_the_quick_preset(capsys):
     assert printed["pnlss"]["samples"] == load_config(quick=True).pnlss.samples != load_config().pnlss.samples
 
 
-def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path):
+def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path, monkeypatch):
     config, out, results = quick_run
     copy = tmp_path / "failing"
     shutil.copytree(out, copy)
-    bad = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "solver": "NO-SUCH-SOLVER"}})
-    again = Study(bad, copy, small=two_masses()).run()
+
+    def failing_iqc(self, case, model, beta):      # runs in the analysis' child process
+        raise SolverError("the solver broke down (injected)")
+
+    monkeypatch.setattr(Study, "_iqc", failing_iqc)
+    changed = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "grid": 11}})   # new keys
+    again = Study(changed, copy, small=two_masses()).run()
     entry = again["iqc"]["0-nominal"]
     assert entry["status"] == "failed" and entry["gamma"] is None
-    assert "iqc-m0-nominal" in entry["message"] and "NO-SUCH-SOLVER" in entry["message"]
+    assert "iqc-m0-nominal" in entry["message"] and "injected" in entry["message"]
     assert "iqc-m0-nominal" not in again["stages"]            # not stored: a rerun tries again
     assert again["stages"]["error-m0"]["from_cache"]           # upstream stages untouched
-    write_report(again, bad, copy)
+    write_report(again, changed, copy)
     report = json.loads((copy / "report.json").read_text())
     assert report["findings"]["iv_gamma_with_error_at_least_without"]["gamma"]["0"]["status_without"] == "failed"
 

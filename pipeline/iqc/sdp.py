@@ -14,17 +14,30 @@ IPM = "IPM"
 SOLVER_DEFAULTS = {"SCS": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iters": 20000}}
 
 
-def check_solver(solver: str, method: str) -> str:
-    """The solver's name in capitals; :class:`ConfigError` for an unknown one or IPM off the frequency route."""
-    name = str(solver).upper()
+def sdp_solvers() -> list[str]:
+    """The installed cvxpy solvers that take semidefinite constraints (those an IQC analysis needs)."""
+    try:
+        from cvxpy.reductions.solvers.defines import SOLVER_MAP_CONIC
+    except ImportError:                 # another cvxpy layout: trust the installed list
+        return list(cp.installed_solvers())
+    return [n for n in cp.installed_solvers() if n in SOLVER_MAP_CONIC and any(
+        c.__name__ in ("PSD", "SvecPSD") for c in SOLVER_MAP_CONIC[n].SUPPORTED_CONSTRAINTS)]
+
+
+def check_solver(solver: str, method: str, *, key: str = "solver") -> str:
+    """The solver's name in capitals; :class:`ConfigError` for an unknown one, one without
+    semidefinite constraints, or IPM off the frequency route (``key`` names the setting)."""
+    if not isinstance(solver, str):
+        raise ConfigError(f"{key} must be a solver name, got {type(solver).__name__} {solver!r}")
+    name = solver.upper()
     if name == IPM:
         if method != "frequency":
-            raise ConfigError(f"solver {IPM!r} (pipeline.iqc.ipm) solves the frequency route only; "
-                              f"use method='frequency' or a cvxpy solver {cp.installed_solvers()}")
+            raise ConfigError(f"{key} {IPM!r} (pipeline.iqc.ipm) solves the frequency route only; "
+                              f"use method='frequency' or a cvxpy SDP solver {sdp_solvers()}")
         return name
-    if name not in cp.installed_solvers():
-        raise ConfigError(f"unknown or uninstalled solver {solver!r}; installed: "
-                          f"{[IPM, *cp.installed_solvers()]}")
+    if name not in sdp_solvers():
+        raise ConfigError(f"{key} {solver!r} is not an installed SDP solver; use {IPM!r} (the frequency "
+                          f"route's interior-point method) or one of {sdp_solvers()}")
     return name
 
 

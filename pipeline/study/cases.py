@@ -126,6 +126,10 @@ class Case(ABC):
         """The disturbance's channels, units and gains per group (None: d is the input, unscaled)."""
         return None
 
+    def search_channels(self) -> tuple[str, ...]:
+        """The channels of d an error search can search (``error_gain.signals`` names them)."""
+        return tuple(self.system.input_names)
+
     def seed_model(self):
         """A linear model of the falsified maps (d -> performance output) for model seeding: the
         discrete linearisation at the operating point."""
@@ -220,6 +224,10 @@ class UASCase(Case):
             raise ConfigError(f"error_gain.signals {unknown} are not channels of the UAS disturbance {names}")
         return ErrorGain(pair=pair, signals=pair.box(chosen), noise_seed=cfg.seed,
                          **segmentation(cfg, self.dt, pair.default_segmentation))
+
+    def search_channels(self) -> tuple[str, ...]:
+        """The 18 channels of the normalised disturbance d."""
+        return tuple(self.loop.disturbance_names)
 
     def seed_model(self):
         """The linear closed loop at trim, d (normalised) -> x_bar: the LFT's nominal part."""

@@ -23,8 +23,8 @@ single_threaded_blas()  # before numpy loads (pipeline.study.threads)
 
 from lftgym._cli import INTERRUPTED, USER_ERROR, writable_folder  # noqa: E402
 from lftgym.errors import LftgymError  # noqa: E402
-from pipeline.study import settings  # noqa: E402
-from pipeline.study.config import SYSTEMS, StudyConfig, check_sizes, load_config  # noqa: E402
+from pipeline.study.config import SYSTEMS, StudyConfig, config_toml, load_config  # noqa: E402
+from pipeline.study.validation import check_against_system  # noqa: E402
 
 log = logging.getLogger("lftgym.pipeline")
 
@@ -78,9 +78,10 @@ class _Progress(logging.Handler):
 def check_before_run(config: StudyConfig) -> None:
     """What can be checked once the system is built, before the first stage.
 
-    Builds the case (for the UAS: the trim, which fails on a condition without one) and bounds
-    the number l of LPV parameters by the variables that enter f or h nonlinearly, against which
-    ``cfnn.ms``, ``choice.extra`` and ``iqc.ms`` are checked (:func:`pipeline.study.config.check_sizes`).
+    Builds the case (for the UAS: the trim, which fails on a condition without one), bounds the
+    number l of LPV parameters by the variables that enter f or h nonlinearly, and checks the
+    settings that need the system against it (:func:`pipeline.study.validation.check_against_system`:
+    the sizes m, the names of variables and channels, the memory).
 
     Raises
     ------
@@ -92,7 +93,9 @@ def check_before_run(config: StudyConfig) -> None:
     case = make_case(config)
     nonlinear = detect_structure(case.system, case.envelope, case.x0, case.u0,
                                  seed=config.pnlss.seed).nonlinear_variables()
-    check_sizes(config, len(nonlinear), nonlinear)
+    check_against_system(config, nonlinear=nonlinear, variables=case.system.variable_names,
+                         envelope=case.envelope.names,
+                         channels=case.search_channels() if config.error_gain.signals is not None else ())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,12 +112,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         overrides = {"system": {"name": args.system}} if args.system else {}
         config = load_config(args.config, quick=args.quick, overrides=overrides)
-        text = settings.to_toml(config)
+        text = config_toml(config)
         if args.print_config:
             print(text, end="")
             return 0
         writable_folder(args.out)
         check_before_run(config)
+        settings_file = args.out / "settings.toml"
+        settings_file.write_text(f"# effective settings of this run{' (--quick)' if args.quick else ''}\n{text}")
+    except OSError as exc:
+        print(f"error: cannot write {exc.filename or args.out} ({exc.strerror or exc}); choose another --out",
+              file=sys.stderr)
+        return USER_ERROR
     except LftgymError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return USER_ERROR
@@ -124,8 +133,6 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.study.report import write_report
     from pipeline.study.study import Study
     start = time.perf_counter()
-    settings_file = args.out / "settings.toml"
-    settings_file.write_text(f"# effective settings of this run{' (--quick)' if args.quick else ''}\n{text}")
     with _Progress():
         log.info("%s configuration of %s; settings in %s (python -m pipeline --print-config prints them)",
                  "quick" if args.quick else "full", config.system.name, settings_file)
@@ -138,6 +145,11 @@ def main(argv: list[str] | None = None) -> int:
             return INTERRUPTED
         except LftgymError as exc:
             print(f"error: {exc}", file=sys.stderr)
+            return USER_ERROR
+        except OSError as exc:         # the folder made read-only, the disk full, while the study ran
+            print(f"error: cannot write {exc.filename or args.out} ({exc.strerror or exc}); the completed "
+                  f"stages are stored in {args.out / 'cache'}: make {args.out} writable and run the same "
+                  "command again to resume", file=sys.stderr)
             return USER_ERROR
         missing = sorted(set(config.iqc.ms or ()) - set(results["choice"]["chosen"]))
         if missing:

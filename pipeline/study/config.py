@@ -12,7 +12,9 @@ any subset, with one table per section, e.g.::
     budget = 120
 
 Unknown keys and wrong types raise :class:`lftgym.errors.ConfigError` naming the key
-(:mod:`pipeline.study.settings`). ``python -m pipeline --print-config`` prints the effective settings.
+(:mod:`pipeline.study.settings`), and :func:`pipeline.study.validation.validate` checks every
+setting in one pass before anything runs.
+``python -m pipeline --print-config`` prints the effective settings (those of the study's system).
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lftgym.errors import ConfigError
 from pipeline.study import settings
 
 SYSTEMS = ("uas", "pendulum", "duffing")
@@ -276,12 +277,26 @@ QUICK_SYSTEM: dict[str, dict[str, Any]] = {
 }
 
 
+#: settings that only the UAS case uses (the small systems have no closed loop, no coverage search
+#: and no sensor-noise channels): left out of the printed settings of a small system
+UAS_ONLY = ("system.airspeed", "system.turbulence", "coverage.agent", "coverage.database", "coverage.mirror",
+            "iqc.banded_white", "iqc.omega", "iqc.poles")
+
+
+def config_toml(config: StudyConfig) -> str:
+    """The effective settings as TOML, those of the study's system only (:data:`UAS_ONLY`)."""
+    if config.system.name == "uas":
+        return settings.to_toml(config)
+    return (f"# settings of the UAS case only, without effect on {config.system.name}, left out: "
+            f"{', '.join(UAS_ONLY)}\n" + settings.to_toml(config, omit=UAS_ONLY))
+
+
 def load_config(path: str | Path | None = None, *, quick: bool = False,
                 overrides: dict[str, Any] | None = None) -> StudyConfig:
     """The defaults, then :data:`QUICK` (with ``quick``), then the TOML file, then ``overrides``.
 
     With ``quick``, :data:`QUICK_SYSTEM` of the system named by the file or the overrides is
-    applied after :data:`QUICK`. The result is checked by :func:`validate`.
+    applied after :data:`QUICK`. The result is checked by :func:`pipeline.study.validation.validate`.
     """
     data: dict[str, Any] = {}
     if path is not None:
@@ -292,116 +307,6 @@ def load_config(path: str | Path | None = None, *, quick: bool = False,
         name = settings.merge(settings.merge(config, data), overrides or {}).system.name
         config = settings.merge(settings.merge(config, QUICK), QUICK_SYSTEM.get(name, {}))
     config = settings.merge(settings.merge(config, data), overrides or {})
+    from pipeline.study.validation import validate
     validate(config)
     return config
-
-
-def _at_least(config: StudyConfig, low: float, *keys: str) -> None:
-    for key in keys:
-        section, name = key.split(".")
-        value = getattr(getattr(config, section), name)
-        if value is not None and value < low:
-            raise ConfigError(f"{key} must be at least {low:g}, got {value!r}")
-
-
-def _within(config: StudyConfig, key: str, low: float, high: float, *, open_low: bool = False,
-            open_high: bool = False) -> None:
-    section, name = key.split(".")
-    value = getattr(getattr(config, section), name)
-    if value is None:
-        return
-    if (value <= low if open_low else value < low) or (value >= high if open_high else value > high):
-        raise ConfigError(f"{key} must lie in {'(' if open_low else '['}{low:g}, {high:g}"
-                          f"{')' if open_high else ']'}, got {value!r}")
-
-
-def _one_of(config: StudyConfig, key: str, allowed: tuple[str, ...]) -> None:
-    section, name = key.split(".")
-    value = getattr(getattr(config, section), name)
-    if value not in allowed:
-        raise ConfigError(f"{key} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
-
-
-def validate(config: StudyConfig) -> None:
-    """Check the settings that can be checked without computing anything.
-
-    Names, budgets, sizes and fractions: a setting out of its range raises here, before the first
-    stage, instead of in the stage that uses it. What needs the system (the number l of LPV
-    parameters bounds ``cfnn.ms`` and ``iqc.ms``) is checked by ``python -m pipeline`` once the
-    system is built, still before the first stage.
-
-    Raises
-    ------
-    ConfigError
-        Naming the first setting out of its range.
-    """
-    from agents import NAMES
-    _one_of(config, "system.name", SYSTEMS)
-    _one_of(config, "system.turbulence", ("light", "moderate", "none"))
-    _one_of(config, "coverage.agent", NAMES)
-    _one_of(config, "error_gain.agent", NAMES)
-    _one_of(config, "iqc.method", ("frequency", "kyp"))
-    _within(config, "system.airspeed", 0.0, math.inf, open_low=True, open_high=True)
-    _within(config, "system.dt", 0.0, math.inf, open_low=True, open_high=True)
-    _at_least(config, 2, "pnlss.samples")
-    _at_least(config, 1, "coverage.budget", "coverage.database", "coverage.n_segments",
-              "coverage.segment_steps", "coverage.bins", "coverage.patience", "cfnn.epochs",
-              "cfnn.batch_size", "error_gain.budget", "error_gain.sandwich_budget", "error_gain.workers", "iqc.workers",
-              "iqc.basis_length")
-    _at_least(config, 2, "pnlss.degree", "iqc.grid")
-    _at_least(config, 0, "cfnn.patience", "coverage.L_v", "iqc.max_rounds", "iqc.margin", "choice.max_ratio")
-    _one_of(config, "coverage.selection", ("discrepancy", "grid"))
-    _at_least(config, 1, "coverage.md_samples")
-    _at_least(config, 0, "coverage.L_v_fraction")
-    _within(config, "coverage.initial_fraction", 0.0, 1.0)
-    _within(config, "cfnn.val_fraction", 0.0, 1.0, open_low=True, open_high=True)
-    _within(config, "cfnn.lr", 0.0, math.inf, open_low=True, open_high=True)
-    _within(config, "cfnn.max_seconds", 0.0, math.inf, open_low=True)
-    _within(config, "iqc.timeout_s", 0.0, math.inf, open_low=True)
-    _within(config, "error_gain.horizon_s", 0.0, math.inf, open_low=True, open_high=True)
-    _within(config, "error_gain.segment_s", 0.0, math.inf, open_low=True, open_high=True)
-    eg = config.error_gain
-    if eg.horizon_s is not None and eg.segment_s is not None and eg.horizon_s < eg.segment_s:
-        raise ConfigError(f"error_gain.horizon_s ({eg.horizon_s:g} s) is shorter than one segment "
-                          f"(error_gain.segment_s = {eg.segment_s:g} s); lengthen the horizon or shorten "
-                          "the segments")
-    if "iqc" not in eg.pairs or any(p not in ("iqc", "eom") for p in eg.pairs):
-        raise ConfigError(f"error_gain.pairs must be ['iqc'] or ['iqc', 'eom'] (the IQC analysis uses the "
-                          f"iqc pair's bound), got {eg.pairs!r}")
-    _within(config, "iqc.eps", 0.0, math.inf, open_low=True, open_high=True)
-    _within(config, "iqc.pole", -1.0, 1.0, open_low=True, open_high=True)
-    for key, values, low in (("cfnn.ms", config.cfnn.ms, 1), ("iqc.ms", config.iqc.ms, 0),
-                             ("choice.extra", config.choice.extra, 1)):
-        bad = [m for m in values or () if m < low]
-        if bad:
-            raise ConfigError(f"{key} {bad}: every m must be at least {low} (m is a number of scheduling "
-                              "parameters; m = 0 is the linearised model)")
-
-
-def check_sizes(config: StudyConfig, l_max: int, nonlinear: tuple[str, ...]) -> None:
-    """Check ``cfnn.ms``, ``iqc.ms`` and ``choice.extra`` against an upper bound of l.
-
-    Parameters
-    ----------
-    config : StudyConfig
-    l_max : int
-        An upper bound of l, the number of LPV scheduling parameters: the number of variables that
-        enter f or h nonlinearly (each parameter is one of them).
-    nonlinear : tuple of str
-        Those variables, for the message.
-
-    Raises
-    ------
-    ConfigError
-        If a reduced size is not below ``l_max`` or an analysed m is above it.
-    """
-    why = (f"the system's f and h depend nonlinearly on {l_max} variable(s) ({', '.join(nonlinear)}), "
-           f"so the LPV model has l <= {l_max} parameters")
-    for key, values in (("cfnn.ms", config.cfnn.ms), ("choice.extra", config.choice.extra)):
-        bad = [m for m in values or () if m >= l_max]
-        if bad:
-            raise ConfigError(f"{key} {bad}: a reduced size m must be below l; {why}")
-    bad = [m for m in config.iqc.ms or () if m > l_max]
-    if bad:
-        raise ConfigError(f"iqc.ms {bad}: no such model can be chosen (m = 0, a reduced size, or l); {why}")
-

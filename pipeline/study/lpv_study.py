@@ -16,12 +16,18 @@ from pipeline.study.threads import single_threaded_blas
 
 single_threaded_blas(openmp=True)  # before numpy loads: small dense matrices (pipeline.study.threads)
 
-from lftgym.systems import small
-from lftgym.systems.uas import eom, trim
-from lftgym.systems.uas.envelope import default_envelope
-from pipeline.lft import block_lower_bounds, naive_size, realize, verify
-from pipeline.lpv import LPVFactorization
-from pipeline.pnlss import PNLSS
+from lftgym._cli import run_command  # noqa: E402
+from lftgym.systems import small  # noqa: E402
+from lftgym.systems.uas import eom, trim  # noqa: E402
+from lftgym.systems.uas.envelope import default_envelope  # noqa: E402
+from pipeline.lft import block_lower_bounds, naive_size, realize, verify  # noqa: E402
+from pipeline.lpv import LPVFactorization  # noqa: E402
+from pipeline.pnlss import PNLSS  # noqa: E402
+from pipeline.structure import detect_structure  # noqa: E402
+from pipeline.study import settings  # noqa: E402
+from pipeline.study.config import StudyConfig  # noqa: E402
+from pipeline.study.resources import check_memory  # noqa: E402
+from pipeline.study.validation import check_setting  # noqa: E402
 
 SYSTEMS = ("uas", "pendulum", "duffing", "academic")
 
@@ -57,8 +63,31 @@ def run(name: str = "uas", *, samples: int = 5000, degree: int = 3, seed: int = 
             "lfts": lfts, "timings": timings}
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Command line entry point."""
+#: the options that are study settings: option -> (its setting in pipeline.study.config, its name)
+OPTIONS = {"samples": ("pnlss.samples", "--samples"), "degree": ("pnlss.degree", "--degree"),
+           "seed": ("pnlss.seed", "--seed"), "dt": ("system.dt", "--dt")}
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """The options checked as the study's settings are (:func:`pipeline.study.validation.check_setting`),
+    and the PNLSS fit's memory (:func:`pipeline.study.resources.check_memory`), before any work.
+
+    Raises
+    ------
+    ConfigError
+        Naming the option and its allowed range.
+    """
+    for attr, (key, option) in OPTIONS.items():
+        check_setting(key, getattr(args, attr), name=option)
+    system, envelope, x0, u0, _ = load(args.system)
+    nonlinear = detect_structure(system, envelope, x0, u0, seed=args.seed).nonlinear_variables()
+    config = settings.merge(StudyConfig(), {"pnlss": {"samples": args.samples, "degree": args.degree}})
+    check_memory(config, n_nonlinear=len(nonlinear), n_variables=len(system.variable_names),
+                 labels={"pnlss.samples": "--samples", "pnlss.degree": "--degree"})
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point; a mistake in the options is one ``error:`` line (exit status 2)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--system", choices=SYSTEMS, default="uas")
     parser.add_argument("--samples", type=int, default=5000, help="training samples (default 5000)")
@@ -69,6 +98,12 @@ def main(argv: list[str] | None = None) -> None:
                         help="vary every envelope variable (default) or only those entering f "
                              "nonlinearly, the others at trim (as the paper's case study)")
     args = parser.parse_args(argv)
+    return run_command(lambda: _report(args), interrupted="nothing was saved (the command writes no files)")
+
+
+def _report(args: argparse.Namespace) -> int:
+    """Check the options, run the three stages and print what they found."""
+    check_arguments(args)
     out = run(args.system, samples=args.samples, degree=args.degree, seed=args.seed, dt=args.dt,
               sample=args.sample)
     est = out["pnlss"]
@@ -100,7 +135,8 @@ def main(argv: list[str] | None = None) -> None:
     print("\ntimings (s):")
     for stage, seconds in out["timings"].items():
         print(f"  {stage:>28}: {seconds:8.3f}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -7,8 +7,10 @@ import types
 import typing
 from dataclasses import MISSING, fields, is_dataclass, replace
 from pathlib import Path
+from collections.abc import Collection, Mapping
 from typing import Any, TypeVar
 
+from lftgym._checks import check_choice, check_integer, check_number, check_seed
 from lftgym.errors import ConfigError
 
 T = TypeVar("T")
@@ -57,6 +59,74 @@ def _check_value(value: Any, annotation: Any, key: str) -> Any:
     return value
 
 
+def _check_rule(value: Any, annotation: Any, key: str, rule: Mapping[str, Any]) -> None:
+    """The range, choice or seed ``rule`` of a value already of its annotated type.
+
+    A rule holds ``low``, ``high``, ``open_low``, ``open_high`` (numbers and each item of a list of
+    numbers), ``choices`` (strings) and ``seed`` (an integer seed: 0 .. 2**63 - 1). Every float is
+    checked finite, rule or not.
+    """
+    if value is None:
+        return
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        for option in typing.get_args(annotation):
+            if option is not type(None):
+                try:
+                    _check_value(value, option, key)
+                except ConfigError:
+                    continue
+                return _check_rule(value, option, key, rule)
+        return
+    if origin in (list, tuple):
+        item = (typing.get_args(annotation) or (Any,))[0]
+        for i, v in enumerate(value):
+            _check_rule(v, item, f"{key}[{i}]", rule)
+        return
+    bounds = {k: rule[k] for k in ("low", "high") if k in rule}
+    if annotation is int:
+        if rule.get("seed"):
+            check_seed(value, key)
+        else:
+            check_integer(value, key, **bounds)
+    elif annotation is float:
+        check_number(value, key, **bounds, open_low=rule.get("open_low", False),
+                     open_high=rule.get("open_high", False))
+    elif annotation is str and "choices" in rule:
+        check_choice(value, key, rule["choices"])
+
+
+def check_fields(config: Any, rules: Mapping[str, Mapping[str, Any]], *, prefix: str = "") -> None:
+    """Check every field of a (nested) settings dataclass: its type, then its rule in ``rules``.
+
+    Parameters
+    ----------
+    config : dataclass instance
+        The settings, with nested sections.
+    rules : mapping
+        Dotted key (``"pnlss.degree"``) -> rule (see :func:`_check_rule`).
+
+    Raises
+    ------
+    ConfigError
+        Naming the first field of the wrong type or out of its range.
+    """
+    hints = typing.get_type_hints(type(config))
+    for f in fields(config):
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        value = getattr(config, f.name)
+        if is_dataclass(value):
+            check_fields(value, rules, prefix=key)
+            continue
+        check_value(value, hints[f.name], key, rules.get(key, {}))
+
+
+def check_value(value: Any, annotation: Any, key: str, rule: Mapping[str, Any]) -> None:
+    """One value against its field annotation (as read from TOML) and its rule (:func:`_check_rule`)."""
+    _check_value(value, annotation, key)
+    _check_rule(value, annotation, key, rule)
+
+
 def from_mapping(cls: type[T], data: dict[str, Any], *, prefix: str = "") -> T:
     """Build dataclass ``cls`` from ``data``; unknown keys and wrong types raise ConfigError."""
     hints = typing.get_type_hints(cls)
@@ -77,11 +147,19 @@ def from_mapping(cls: type[T], data: dict[str, Any], *, prefix: str = "") -> T:
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
-    """The parsed TOML file; a missing or malformed file raises ConfigError."""
+    """The parsed TOML file; a missing, unreadable, binary or malformed file raises ConfigError."""
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {path} is a folder; name a TOML file of settings")
     try:
-        return tomllib.loads(Path(path).read_text())
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise ConfigError(f"config file {path} does not exist") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {path} is not a text file (byte {exc.start} is not UTF-8); "
+                          "name a TOML file of settings") from exc
+    except OSError as exc:
+        raise ConfigError(f"cannot read the config file {path} ({exc.strerror or exc})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
 
@@ -109,8 +187,9 @@ def merge(config: T, overrides: dict[str, Any], *, prefix: str = "") -> T:
     return replace(config, **changes)
 
 
-def to_toml(config: Any) -> str:
-    """The settings written as TOML (tables for nested dataclasses; None values omitted)."""
+def to_toml(config: Any, *, omit: Collection[str] = ()) -> str:
+    """The settings written as TOML (tables for nested dataclasses; None values and the dotted keys
+    ``omit`` left out)."""
     lines: list[str] = []
 
     def scalar(v: Any) -> str:
@@ -127,7 +206,7 @@ def to_toml(config: Any) -> str:
         if name:
             lines.append(f"\n[{name}]")
         for key, value in plain:
-            if value is not None and not is_dataclass(value):
+            if value is not None and not is_dataclass(value) and (f"{name}.{key}" if name else key) not in omit:
                 lines.append(f"{key} = {scalar(value)}")
         for key, value in plain:
             if is_dataclass(value):

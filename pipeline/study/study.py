@@ -38,6 +38,7 @@ from pipeline.error_gain import error_bounds, sandwich_gain, scheduling_limits
 from pipeline.study.cache import StageCache
 from pipeline.study.cases import Case, make_case, state_space_lft
 from pipeline.study.config import StudyConfig
+from pipeline.study.validation import validate
 from pipeline.study.results import delta_e_bound
 from pipeline.study.stages import Stages
 
@@ -64,6 +65,7 @@ class Study:
     """
 
     def __init__(self, config: StudyConfig, out: str | Path, *, small: SmallSystem | None = None) -> None:
+        validate(config)                                     # every setting, before anything runs
         self.config = config
         self.out = Path(out)
         self.cache = StageCache(self.out / "cache")          # raises ConfigError if not writable
