@@ -32,12 +32,12 @@ def selection(l: int, width: int) -> np.ndarray:
     return W1
 
 
-def rank_m_data(l: int, m: int, width: int, n: int, seed: int) -> np.ndarray:
-    """Samples whose rho = W1 z lies on an m-dimensional affine subspace."""
+def rank_m_data(l: int, m: int, width: int, n: int, seed: int, *, offset: bool = True) -> np.ndarray:
+    """Samples whose rho = W1 z lies on an m-dimensional affine subspace (through 0 without ``offset``)."""
     rng = np.random.default_rng(seed)
     z = rng.normal(size=(n, width))
     basis = np.linalg.qr(rng.normal(size=(l, m)))[0]
-    z[:, :l] = (0.5 * rng.normal(size=(n, m))) @ basis.T + rng.normal(size=l)
+    z[:, :l] = (0.5 * rng.normal(size=(n, m))) @ basis.T + (rng.normal(size=l) if offset else 0.0)
     return z
 
 
@@ -96,11 +96,16 @@ def test_expand_lpv_of_a_constant_decoder_is_lti():
 
 
 def test_pca_is_exact_on_rank_m_data_and_not_below(lpv3):
+    # the affine PCA on an affine subspace, the trim-exact one (about rho = 0) on a subspace through 0
+    for trim_exact, offset in ((False, True), (True, False)):
+        z = rank_m_data(3, 2, 5, 600, seed=8, offset=offset)
+        exact = PCAReduction(m=2, trim_exact=trim_exact).fit(lpv3, selection(3, 5), z)
+        assert exact.val_loss_ < 1e-20 and exact.train_loss_ < 1e-20
+        short = PCAReduction(m=1, trim_exact=trim_exact).fit(lpv3, selection(3, 5), z)
+        assert short.val_loss_ > 1e-3
+    # a trim-exact reduction cannot follow an offset subspace (rho_hat(0) = 0): far from exact
     z = rank_m_data(3, 2, 5, 600, seed=8)
-    exact = PCAReduction(m=2).fit(lpv3, selection(3, 5), z)
-    assert exact.val_loss_ < 1e-20 and exact.train_loss_ < 1e-20
-    short = PCAReduction(m=1).fit(lpv3, selection(3, 5), z)
-    assert short.val_loss_ > 1e-3
+    assert PCAReduction(m=2).fit(lpv3, selection(3, 5), z).val_loss_ > 1e-3
 
 
 def test_cfnn_training_drives_loss_near_zero_on_rank_m_data(lpv3):
@@ -117,7 +122,7 @@ def test_cfnn_training_drives_loss_near_zero_on_rank_m_data(lpv3):
     # a limit (small encoder weights, large decoder weights), so the loss keeps falling slowly.
     assert fit.history_[0]["val_loss"] > 0.3 * baseline and fit.best_epoch_ > 30
     assert fit.val_loss_ < 1e-2 * baseline
-    # A network whose decoder inverts its encoder (PCA start, tanh in its linear range): ~0.
+    # A network whose decoder inverts its encoder (the PCA start: the linear path, tanh at zero): ~0.
     inverse = CFNN(m=1, max_epochs=1, trim_exact=False, seed=1).fit(lpv3, W1, z)
     assert inverse.history_[0]["val_loss"] < 1e-5 * baseline
 
@@ -129,6 +134,37 @@ def test_cfnn_is_reproducible_with_a_seed(lpv3):
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert fits[0].history_ == fits[1].history_ and fits[0].val_loss_ == fits[1].val_loss_
     assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_cfnn_training_is_deterministic_whatever_the_caller_s_torch_threads(lpv3):
+    z = np.random.default_rng(10).normal(size=(800, 5))
+    before = torch.get_num_threads()
+    fits = []
+    try:
+        for threads in (1, 2):       # the caller's setting differs; the fit runs on its own n_threads
+            torch.set_num_threads(threads)
+            fits.append(CFNN(m=2, max_epochs=4, n_encoder=3, hidden=4, seed=7).fit(lpv3, selection(3, 5), z))
+            assert torch.get_num_threads() == threads and not torch.are_deterministic_algorithms_enabled()
+    finally:
+        torch.set_num_threads(before)
+    a, b = (f.network_.state_dict() for f in fits)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert fits[0].history_ == fits[1].history_
+
+
+@pytest.mark.parametrize("trim_exact, n_encoder", [(True, 2), (False, 2), (True, 3)])
+def test_cfnn_starts_exactly_at_pca(lpv3, trim_exact, n_encoder):
+    # the epoch-0 network is the PCA reduction of the same split: equal losses up to rounding
+    # (the projection is computed in other products), whatever the data's offset
+    z = rank_m_data(3, 2, 5, 900, seed=13) + np.random.default_rng(14).normal(scale=0.1, size=(900, 5))
+    W1 = selection(3, 5)
+    fit = CFNN(m=1, max_epochs=2, n_encoder=n_encoder, hidden=4, trim_exact=trim_exact, seed=0).fit(lpv3, W1, z)
+    pca = PCAReduction(m=1, trim_exact=trim_exact).fit(lpv3, W1, z)
+    assert fit.history_[0]["val_loss"] == pytest.approx(pca.val_loss_, rel=1e-10)
+    assert fit.history_[0]["train_loss"] == pytest.approx(pca.train_loss_, rel=1e-10)
+    assert fit.val_loss_ <= fit.history_[0]["val_loss"]          # the best epoch is kept
+    with pytest.raises(ConfigError, match="linear path"):
+        CFNN(m=1, linear_path=False).fit(lpv3, W1, z)
 
 
 def test_cfnn_beats_pca_and_its_losses_are_consistent(lpv3):
@@ -146,8 +182,9 @@ def test_cfnn_beats_pca_and_its_losses_are_consistent(lpv3):
     dm = lpv3.matrices(rho) - red.lpv.matrices(red.encoder(z[val]))
     assert np.mean(np.sum(np.einsum("nrc,nc->nr", dm, w) ** 2, axis=1)) == pytest.approx(fit.val_loss_,
                                                                                             rel=1e-9)
-    assert red.mu_bounds.shape == (1, 2) and np.all(red.mu_bounds[:, 0] >= -1)
-    assert np.all(red.mu_bounds[:, 1] <= 1) and np.all(red.dmu_bound > 0)
+    mu = red.encoder(z.reshape(10, 300, 5))
+    np.testing.assert_allclose(red.mu_bounds, [[mu.min(), mu.max()]], rtol=1e-12)
+    np.testing.assert_allclose(red.dmu_bound, [np.abs(np.diff(mu, axis=1)).max()], rtol=1e-12)
 
 
 def test_encoder_matches_network(lpv3):

@@ -9,7 +9,7 @@ import pytest
 
 from lftgym import ConfigError
 from pipeline.cfnn import PCAReduction, expand_lpv
-from pipeline.cfnn.study import Case, format_table, rows_as_dicts, run_study
+from pipeline.cfnn.study import Case, format_table, rows_as_dicts, run_study, uas_case
 from pipeline.lft import realize
 from test_cfnn import random_lpv, selection
 
@@ -50,3 +50,16 @@ def test_reduced_lft_matches_reduced_lpv(case):
     mu_traj = (case.trajectories @ case.W1.T - pca.mean_) @ pca.V_
     np.testing.assert_allclose(red.mu_bounds[:, 0], mu_traj.min(axis=(0, 1)), rtol=1e-12)
     np.testing.assert_allclose(red.dmu_bound, np.abs(np.diff(mu_traj, axis=1)).max(axis=(0, 1)), rtol=1e-12)
+
+
+def test_quick_uas_cfnn_is_never_worse_than_pca_at_any_m():
+    # the data of python -m pipeline.cfnn --quick (8 closed-loop flights of 30 s, 5 epochs): the
+    # CFNN starts at the PCA reduction and keeps its best validation epoch, so at every m its
+    # validation loss is at most PCA's (to rounding: the projection is computed in other products)
+    case = uas_case(n_flights=8, duration=30.0, seed=0)
+    rows = run_study(case, max_epochs=5, patience=8, seed=0, realize=False)
+    assert [r.m for r in rows] == [5, 4, 3, 2, 1]
+    for r in rows:
+        assert r.val_loss <= r.pca_val_loss * (1 + 1e-9), (r.m, r.val_loss, r.pca_val_loss)
+    # and the training improves on it somewhere (here by 46 % at m = 4)
+    assert min(r.val_loss / r.pca_val_loss for r in rows) < 0.9

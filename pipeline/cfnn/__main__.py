@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
+from lftgym._checks import MAX_SEED
 from lftgym._cli import heartbeat, run_command, writable_file
 
 
@@ -31,15 +33,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     for option, value, ok in (("--flights", args.flights, args.flights is None or args.flights >= 1),
-                              ("--duration", args.duration, args.duration > 0),
+                              ("--duration", args.duration, math.isfinite(args.duration) and args.duration > 0),
                               ("--epochs", args.epochs, args.epochs is None or args.epochs >= 1),
-                              ("--patience", args.patience, args.patience >= 0),
-                              ("--lr", args.lr, args.lr > 0),
-                              ("--sigma-bar", args.sigma_bar, args.sigma_bar >= 0),
-                              ("--m", args.m, all(m >= 1 for m in args.m or ()))):
+                              ("--patience", args.patience, args.patience >= 1),
+                              ("--lr", args.lr, math.isfinite(args.lr) and args.lr > 0),
+                              ("--sigma-bar", args.sigma_bar, math.isfinite(args.sigma_bar) and args.sigma_bar >= 0),
+                              ("--m", args.m, all(m >= 1 for m in args.m or ())),
+                              ("--seed", args.seed, 0 <= args.seed <= MAX_SEED)):
         if not ok:
-            parser.error(f"{option} {value} is out of range (flights, epochs and m at least 1, "
-                         "duration and lr positive, patience and sigma-bar not negative)")
+            parser.error(f"{option} {value} is out of range (flights, epochs, patience and m at least 1, "
+                         "duration and lr positive and finite, sigma-bar finite and not negative, seed "
+                         "in 0 .. 2**63 - 1)")
     return args
 
 

@@ -131,3 +131,14 @@ def principal_axes(rho: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     V = vt[:m].T
     # A deterministic sign: the largest entry of each direction is positive.
     return mean, V * np.sign(V[np.abs(V).argmax(axis=0), np.arange(m)])
+
+
+def pca_projection(rho: np.ndarray, m: int, *, trim_exact: bool) -> tuple[np.ndarray, np.ndarray]:
+    """PCA's reconstruction ``rho_hat = V V^T (rho - offset) + offset``: ``(offset, V)``.
+
+    ``V`` holds the ``m`` leading principal directions of ``rho`` (:func:`principal_axes`); the
+    offset is the mean of rho, or 0 with ``trim_exact`` (the projection through the operating
+    point, so that ``rho_hat = 0`` at trim).
+    """
+    mean, V = principal_axes(rho, m)
+    return (np.zeros_like(mean) if trim_exact else mean), V

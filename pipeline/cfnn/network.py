@@ -10,13 +10,19 @@ from lftgym.errors import ConfigError, ShapeError
 
 
 class CascadeNet(nn.Module):
-    """The CFNN of Fig. 1, eqs. (10)-(12).
+    """The CFNN of Fig. 1, eqs. (10)-(12), with a linear path beside the encoder's tanh layers.
 
     ``rho = W1 w`` (eq. (10), fixed), ``c1 = (rho - shift) / scale`` (a fixed standardisation,
     part of the encoder eta), then ``n_encoder - 1`` layers ``c_k = tanh(W_k c_{k-1} + b_k)``
-    (eq. (11)), the last of width ``m`` giving ``mu = eta(rho)``, and the linear decoder
-    ``rho_hat = W mu + b`` (eq. (12)). The output is ``[w; rho_hat]``, the input concatenated
-    with the decoder's output (the cascade connection).
+    (eq. (11)), the last of width ``m``, and the linear decoder ``rho_hat = W mu + b`` (eq. (12)).
+    The output is ``[w; rho_hat]``, the input concatenated with the decoder's output (the cascade
+    connection).
+
+    With ``linear_path`` (the default) the encoder is ``mu = L c1 + c_{n_e}``: a linear map of
+    the standardised rho added to the tanh layers' output, a cascade connection from the
+    encoder's input to its output. It lets the network hold a linear reduction exactly (the PCA
+    projection, ``CFNN(init="pca")``, with the last tanh layer at zero) and leaves the tanh layers
+    the nonlinear part; without it, eq. (11) as it stands.
 
     Exact at trim (``trim_exact``, the default): the encoder is eq. (11) less its value at the
     operating point, ``mu = eta(rho) - eta(0)``, and the decoder (12) has no bias, ``b = 0``. So
@@ -42,12 +48,14 @@ class CascadeNet(nn.Module):
     trim_exact : bool
         Encoder shifted by its value at trim and decoder without bias (see above); False: eqs.
         (11)-(12) as they stand.
+    linear_path : bool
+        Add the linear map ``L c1`` to the encoder's output (see above).
     dtype : torch.dtype
         Floating type of all weights.
     """
 
     def __init__(self, W1, m: int, *, n_encoder: int = 2, hidden: int = 32, shift=None, scale=None,
-                 trim_exact: bool = True, dtype: torch.dtype = torch.float64) -> None:
+                 trim_exact: bool = True, linear_path: bool = True, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
         W1 = np.asarray(W1, dtype=float)
         if W1.ndim != 2:
@@ -71,6 +79,7 @@ class CascadeNet(nn.Module):
         self.trim_exact = bool(trim_exact)
         widths = [l] + [int(hidden)] * (int(n_encoder) - 2) + [self.m]
         self.encoder = nn.ModuleList(nn.Linear(a, b, dtype=dtype) for a, b in zip(widths, widths[1:]))
+        self.linear = nn.Linear(l, self.m, bias=False, dtype=dtype) if linear_path else None
         self.decoder = nn.Linear(self.m, l, bias=not self.trim_exact, dtype=dtype)
 
     def rho(self, w: torch.Tensor) -> torch.Tensor:
@@ -86,13 +95,16 @@ class CascadeNet(nn.Module):
         return self.encode_standardized(self.standardize(rho))
 
     def encode_standardized(self, c: torch.Tensor) -> torch.Tensor:
-        """The trainable encoder layers, eq. (11), from standardised rho (less their value at trim
-        when ``trim_exact``)."""
+        """The trainable encoder layers, eq. (11), and the linear path from standardised rho (less
+        their value at trim when ``trim_exact``)."""
         if self.trim_exact:
             c = torch.cat([c, self.standardize(torch.zeros_like(c[:1]))], dim=0)
+        h = c
         for layer in self.encoder:
-            c = torch.tanh(layer(c))
-        return c[:-1] - c[-1:] if self.trim_exact else c
+            h = torch.tanh(layer(h))
+        if self.linear is not None:
+            h = h + self.linear(c)
+        return h[:-1] - h[-1:] if self.trim_exact else h
 
     def decode(self, mu: torch.Tensor) -> torch.Tensor:
         """``rho_hat = W mu + b``, eq. (12)."""
@@ -103,8 +115,9 @@ class CascadeNet(nn.Module):
         return torch.cat([w, self.decode(self.encode_rho(self.rho(w)))], dim=-1)
 
     def weights(self) -> list[nn.Parameter]:
-        """The trainable weight matrices (the regularised parameters of eq. (13))."""
-        return [layer.weight for layer in [*self.encoder, self.decoder]]
+        """The trainable weight matrices (the regularised parameters of eq. (13)), the linear path's too."""
+        extra = [] if self.linear is None else [self.linear]
+        return [layer.weight for layer in [*self.encoder, *extra, self.decoder]]
 
     def biases(self) -> list[nn.Parameter]:
         """The trainable biases (not regularised; the decoder has none when ``trim_exact``)."""
@@ -123,3 +136,7 @@ class CascadeNet(nn.Module):
         """Encoder weights and biases as numpy arrays, in order."""
         return [(layer.weight.detach().numpy().copy(), layer.bias.detach().numpy().copy())
                 for layer in self.encoder]
+
+    def numpy_linear(self) -> np.ndarray | None:
+        """The linear path's matrix ``L`` (m, l) as a numpy array (None without one)."""
+        return None if self.linear is None else self.linear.weight.detach().numpy().copy()

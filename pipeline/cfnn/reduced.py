@@ -22,10 +22,10 @@ class Encoder:
     """``mu = eta(W1 z_bar)`` in numpy over any leading batch shape (for quasi-LPV simulation).
 
     ``c = (W1 z - shift) / scale``, then ``c = g(W_k c + b_k)`` for each layer, with ``g`` tanh
-    (the CFNN, eq. (11)) or the identity (the linear PCA encoder). With ``trim_exact`` the value
-    of these layers at the operating point (``rho = 0``) is subtracted, ``mu = eta(rho) - eta(0)``
-    (the CFNN's trim-exact encoder, :class:`~pipeline.cfnn.network.CascadeNet`), so ``mu = 0``
-    exactly at trim.
+    (the CFNN, eq. (11)) or the identity (the linear PCA encoder), plus ``linear @ c1`` (the
+    CFNN's linear path, :class:`~pipeline.cfnn.network.CascadeNet`). With ``trim_exact`` the
+    value at the operating point (``rho = 0``) is subtracted, ``mu = eta(rho) - eta(0)`` (the
+    CFNN's trim-exact encoder), so ``mu = 0`` exactly at trim.
 
     Parameters
     ----------
@@ -40,10 +40,13 @@ class Encoder:
         Number of states (the first ``nx`` entries of z_bar); needed by :meth:`from_state`.
     trim_exact : bool
         Subtract the layers' value at ``rho = 0``.
+    linear : array, shape (m, l), optional
+        The linear path from the standardised rho to mu.
     """
 
     def __init__(self, W1, layers: Sequence[tuple[np.ndarray, np.ndarray]], *, shift, scale,
-                 activation: str = "tanh", nx: int | None = None, trim_exact: bool = False) -> None:
+                 activation: str = "tanh", nx: int | None = None, trim_exact: bool = False,
+                 linear: np.ndarray | None = None) -> None:
         if activation not in ("tanh", "linear"):
             raise ConfigError(f"activation must be 'tanh' or 'linear', got {activation!r}")
         self.W1 = as_finite_array(W1, "W1", ndim=2)
@@ -55,6 +58,10 @@ class Encoder:
         self.nx = None if nx is None else int(nx)
         self.trim_exact = bool(trim_exact)
         self.m = self.layers[-1][0].shape[0]
+        self.linear = None if linear is None else as_finite_array(linear, "linear path", ndim=2)
+        if self.linear is not None and self.linear.shape != (self.m, self.W1.shape[0]):
+            raise ShapeError(f"the linear path must have shape (m, l) = ({self.m}, {self.W1.shape[0]}), "
+                             f"got {self.linear.shape}")
 
     @property
     def n_inputs(self) -> int:
@@ -75,13 +82,16 @@ class Encoder:
         c = (rho.reshape(-1, rho.shape[-1]) - self.shift) / self.scale
         if self.trim_exact:                  # the value at trim, in the same products as the samples
             c = np.concatenate([c, (np.zeros((1, rho.shape[-1])) - self.shift) / self.scale])
+        h = c
         for weight, bias in self.layers:
-            c = c @ weight.T + bias
+            h = h @ weight.T + bias
             if self.activation == "tanh":
-                c = np.tanh(c)
+                h = np.tanh(h)
+        if self.linear is not None:
+            h = h + c @ self.linear.T
         if self.trim_exact:
-            c = c[:-1] - c[-1:]
-        return c.reshape(*rho.shape[:-1], self.m)
+            h = h[:-1] - h[-1:]
+        return h.reshape(*rho.shape[:-1], self.m)
 
     def __call__(self, z_bar) -> np.ndarray:
         """``mu`` of shape ``(..., m)`` from ``z_bar`` of shape ``(..., n + nu)``."""

@@ -56,6 +56,7 @@ class StudyRow:
     seconds: float
     pca_train_loss: float
     pca_delta_size: int | None
+    affine_pca_val_loss: float
     epochs: int
     best_epoch: int
     mu_bounds: list
@@ -145,8 +146,9 @@ def run_study(case: Case, *, ms: Sequence[int] | None = None, realize: bool = Tr
               log: Callable[[str], None] | None = None, **cfnn_options) -> list[StudyRow]:
     """CFNN and PCA for each m (default 1 .. l-1, largest first), with reduced LFT sizes.
 
-    ``cfnn_options`` go to :class:`~pipeline.cfnn.training.CFNN` (``m`` excepted); the PCA uses
-    the same ``val_fraction`` and ``seed``, hence the same split. ``log`` receives a line per m.
+    ``cfnn_options`` go to :class:`~pipeline.cfnn.training.CFNN` (``m`` excepted); the PCA
+    (exact at trim, the CFNN's start) and the affine PCA beside it use the same ``val_fraction``
+    and ``seed``, hence the same split. ``log`` receives a line per m.
     """
     l = case.lpv.n_params
     check_sizes(ms, l)
@@ -158,32 +160,36 @@ def run_study(case: Case, *, ms: Sequence[int] | None = None, realize: bool = Tr
     for m in ms:
         cfnn = CFNN(m=m, **cfnn_options).fit(case.lpv, case.W1, case.trajectories)
         pca = PCAReduction(m=m, **split).fit(case.lpv, case.W1, case.trajectories)
+        affine = PCAReduction(m=m, trim_exact=False, **split).fit(case.lpv, case.W1, case.trajectories)
         reduced = cfnn.reduce(trajectories=case.trajectories, realize=realize)
         pca_size = pca.reduce(realize=True).delta_size if realize else None
         rows.append(StudyRow(m=m, train_loss=cfnn.train_loss_, val_loss=cfnn.val_loss_,
                              pca_val_loss=pca.val_loss_, delta_size=reduced.delta_size,
                              seconds=cfnn.seconds_, pca_train_loss=pca.train_loss_,
-                             pca_delta_size=pca_size, epochs=len(cfnn.history_) - 1,
+                             pca_delta_size=pca_size, affine_pca_val_loss=affine.val_loss_,
+                             epochs=len(cfnn.history_) - 1,
                              best_epoch=cfnn.best_epoch_, mu_bounds=reduced.mu_bounds.tolist(),
                              dmu_bound=reduced.dmu_bound.tolist()))
         if log is not None:
-            log(f"m = {m}: V_L {cfnn.val_loss_:.4e} (PCA {pca.val_loss_:.4e}), Delta "
+            log(f"m = {m}: V_L {cfnn.val_loss_:.4e} (PCA {pca.val_loss_:.4e}, affine PCA "
+                f"{affine.val_loss_:.4e}), Delta "
                 f"{reduced.delta_size}, {len(cfnn.history_) - 1} epochs in {cfnn.seconds_:.1f} s")
     return rows
 
 
 def format_table(case: Case, rows: Sequence[StudyRow]) -> str:
-    """The study as a text table (losses are the data term of eq. (13))."""
+    """The study as a text table (losses are the data term of eq. (13); PCA exact at trim, as the
+    CFNN, and the affine PCA beside it)."""
     n = case.trajectories.shape[0] * case.trajectories.shape[1]
     lines = [f"{case.name}: l = {case.lpv.n_params} parameters {list(case.lpv.param_names)}, "
              f"full Delta size {case.full_delta_size}, {n} samples "
              f"({case.trajectories.shape[0]} trajectories); setup {case.seconds:.1f} s",
-             f"{'m':>3} {'T_L':>11} {'V_L':>11} {'PCA V_L':>11} {'V_L/PCA':>8} {'Delta':>6} "
-             f"{'PCA Delta':>9} {'epochs':>6} {'time s':>7}"]
+             f"{'m':>3} {'T_L':>11} {'V_L':>11} {'PCA V_L':>11} {'V_L/PCA':>8} {'affine PCA':>11} "
+             f"{'Delta':>6} {'PCA Delta':>9} {'epochs':>6} {'time s':>7}"]
     for r in rows:
         lines.append(f"{r.m:>3} {r.train_loss:>11.4e} {r.val_loss:>11.4e} {r.pca_val_loss:>11.4e} "
-                     f"{r.val_loss / r.pca_val_loss:>8.3f} {r.delta_size!s:>6} {r.pca_delta_size!s:>9} "
-                     f"{r.epochs:>6} {r.seconds:>7.1f}")
+                     f"{r.val_loss / r.pca_val_loss:>8.3f} {r.affine_pca_val_loss:>11.4e} {r.delta_size!s:>6} "
+                     f"{r.pca_delta_size!s:>9} {r.epochs:>6} {r.seconds:>7.1f}")
     return "\n".join(lines)
 
 
@@ -195,11 +201,12 @@ def rows_as_dicts(rows: Sequence[StudyRow]) -> list[dict]:
 def reduce_on_runs(lpv: PolyLPV, W1, runs: Sequence[np.ndarray], *, m: int, dt: float, epochs: int,
                    patience: int, lr: float, sigma_bar: float, batch_size: int, val_fraction: float,
                    max_seconds: float | None, seed: int | None) -> dict:
-    """CFNN (trim-exact, early stopping on held-out runs) and PCA reductions to m parameters.
+    """CFNN (trim-exact, started from PCA, early stopping on held-out runs) and PCA reductions to m.
 
-    The study's CFNN stage: both reductions on the same split of ``runs`` (whole runs held out,
+    The study's CFNN stage: the reductions on the same split of ``runs`` (whole runs held out,
     ``val_fraction`` of the samples), the minibatch no larger than the training set, the CFNN's
-    reduced LPV realised as an LFT with sample time ``dt``, the PCA's for its Delta size.
+    reduced LPV realised as an LFT with sample time ``dt``, the PCA's (exact at trim, the CFNN's
+    start) for its Delta size; the affine PCA's losses beside them (not exact at trim).
 
     Parameters
     ----------
@@ -232,11 +239,15 @@ def reduce_on_runs(lpv: PolyLPV, W1, runs: Sequence[np.ndarray], *, m: int, dt: 
     log.info("cfnn m=%d: stopped %s after %d epochs (best %d), validation on held-out %s", m,
              net.stopped_, len(net.history_) - 1, net.best_epoch_, net.split_)
     pca = PCAReduction(m=m, val_fraction=val_fraction, seed=seed).fit(lpv, W1, data, groups=groups)
+    affine = PCAReduction(m=m, val_fraction=val_fraction, seed=seed, trim_exact=False).fit(lpv, W1, data,
+                                                                                          groups=groups)
     red = net.reduce(realize=False)
     lft = realize_lft(red.lpv, dt=dt)
     pca_lft = realize_lft(pca.reduce().lpv)
     return {"m": m, "train_loss": net.train_loss_, "val_loss": net.val_loss_,
-            "pca_train_loss": pca.train_loss_, "pca_val_loss": pca.val_loss_, "delta_size": lft.size,
+            "pca_train_loss": pca.train_loss_, "pca_val_loss": pca.val_loss_,
+            "affine_pca_train_loss": affine.train_loss_, "affine_pca_val_loss": affine.val_loss_,
+            "delta_size": lft.size,
             "pca_delta_size": pca_lft.size, "epochs": len(net.history_) - 1, "best_epoch": net.best_epoch_,
             "stopped": net.stopped_, "validation": net.split_, "seconds": net.seconds_, "history": net.history_,
             "reduced": {"lpv": red.lpv, "encoder": red.encoder, "lft": lft}}

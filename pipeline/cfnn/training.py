@@ -12,14 +12,11 @@ import torch
 
 from lftgym.errors import ConfigError
 from lftgym.polylpv import PolyLPV
-from pipeline.cfnn.data import ReductionData, prepare_data, principal_axes
+from pipeline.cfnn.data import ReductionData, pca_projection, prepare_data
 from pipeline.cfnn.network import CascadeNet
 from pipeline.cfnn.reduced import Encoder, ReducedSystem, build_reduced
 from pipeline.cfnn.torch_lpv import TorchPolyLPV
 
-
-#: With init="pca", the largest |mu| at the start is 1 / PCA_INIT_MARGIN (tanh linear to 0.3 %).
-PCA_INIT_MARGIN = 10.0
 
 log = logging.getLogger("lftgym.pipeline.cfnn")
 
@@ -87,13 +84,18 @@ class CFNN:
     val_fraction : float
         Share of samples held out for validation.
     init : {'pca', 'random'}
-        ``'pca'`` (``n_encoder = 2`` only) starts from the PCA reduction, scaled into tanh's
-        near-linear range, so training starts at about PCA's loss; ``'random'`` uses torch's
-        default initialisation.
+        ``'pca'`` starts from the PCA reduction exactly: the linear path is the projection onto
+        the principal directions, the last tanh layer is zero and the decoder maps back
+        (:class:`~pipeline.cfnn.pca.PCAReduction` with the same ``trim_exact`` and split), so the
+        epoch-0 network is PCA and, since the best validation epoch is kept, the CFNN's
+        validation loss is never above PCA's; ``'random'`` uses torch's default initialisation.
     max_seconds : float or None
         Wall-clock budget; training stops after the epoch that exceeds it.
     trim_exact : bool
         Exact at trim (above); False: eqs. (11)-(12) unconstrained.
+    linear_path : bool
+        The encoder's linear path beside its tanh layers (:class:`~pipeline.cfnn.network.CascadeNet`);
+        ``init='pca'`` needs it.
     n_threads : int
         torch threads during the fit.
     seed : int or None
@@ -129,18 +131,20 @@ class CFNN:
     def __init__(self, *, m: int, n_encoder: int = 2, hidden: int = 32, sigma_bar: float = 1e-6,
                  batch_size: int = 128, lr: float = 1e-3, max_epochs: int = 200, patience: int = 20,
                  val_fraction: float = 0.2, init: str = "pca", max_seconds: float | None = None,
-                 trim_exact: bool = True, n_threads: int = 1, seed: int | None = 0) -> None:
+                 trim_exact: bool = True, linear_path: bool = True, n_threads: int = 1,
+                 seed: int | None = 0) -> None:
         self.m, self.n_encoder, self.hidden = m, n_encoder, hidden
         self.sigma_bar, self.batch_size, self.lr = sigma_bar, batch_size, lr
         self.max_epochs, self.patience, self.val_fraction = max_epochs, patience, val_fraction
         self.init, self.max_seconds, self.n_threads, self.seed = init, max_seconds, n_threads, seed
-        self.trim_exact = trim_exact
+        self.trim_exact, self.linear_path = trim_exact, linear_path
 
     def _check_settings(self) -> None:
         if self.init not in ("pca", "random"):
             raise ConfigError(f"init must be 'pca' or 'random', got {self.init!r}")
-        if self.init == "pca" and self.n_encoder != 2:
-            raise ConfigError("init='pca' needs n_encoder = 2 (one tanh layer); use init='random'")
+        if self.init == "pca" and not self.linear_path:
+            raise ConfigError("init='pca' needs the linear path (linear_path=True) to hold the projection; "
+                              "use init='random' for eq. (11) without it")
         for name in ("batch_size", "max_epochs", "patience", "n_threads"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)}")
@@ -152,23 +156,22 @@ class CFNN:
         shift, scale = rho.mean(axis=0), rho.std(axis=0)
         scale = np.where(scale > 0, scale, 1.0)
         net = CascadeNet(W1, self.m, n_encoder=self.n_encoder, hidden=self.hidden, shift=shift,
-                         scale=scale, trim_exact=self.trim_exact)
+                         scale=scale, trim_exact=self.trim_exact, linear_path=self.linear_path)
         if self.init == "pca":
-            mean, V = principal_axes(rho, self.m)
-            # mu starts at PCA's coordinates divided by PCA_INIT_MARGIN times their largest
-            # magnitude, where tanh is nearly linear: the initial loss is about PCA's loss.
-            # (One common gain for all directions, which keeps small-variance directions further
-            # from saturation, gave worse validation losses on the UAS study at m = 5..2.)
-            # Trim-exact, mu is shifted by its value at rho = 0 and the decoder has no bias: it
-            # starts at the projection V V^T rho (PCA's directions, through the operating point).
-            gain = PCA_INIT_MARGIN * np.abs((rho - mean) @ V).max(axis=0)
-            gain = np.where(gain > 0, gain, 1.0)
+            # The linear path is the projection L c1 = V^T (rho - shift) and the last tanh layer
+            # is zero, so mu = V^T (rho - shift) (V^T rho when trim-exact: the value at rho = 0 is
+            # subtracted); the decoder W = V, b = mean + V V^T (shift - mean) maps it back to PCA's
+            # rho_hat = V V^T (rho - mean) + mean (mean taken as 0 when trim-exact: the projection
+            # through the operating point onto the principal directions). The tanh layer leaves
+            # zero with its first step (its gradient there is the linear path's).
+            mean, V = pca_projection(rho, self.m, trim_exact=self.trim_exact)
             with torch.no_grad():
-                net.encoder[0].weight.copy_(torch.as_tensor((V * scale[:, None]).T / gain[:, None]))
-                net.encoder[0].bias.copy_(torch.as_tensor(V.T @ (shift - mean) / gain))
-                net.decoder.weight.copy_(torch.as_tensor(V * gain))
+                net.linear.weight.copy_(torch.as_tensor(V.T * scale[None, :]))
+                net.encoder[-1].weight.zero_()
+                net.encoder[-1].bias.zero_()
+                net.decoder.weight.copy_(torch.as_tensor(V))
                 if net.decoder.bias is not None:
-                    net.decoder.bias.copy_(torch.as_tensor(mean))
+                    net.decoder.bias.copy_(torch.as_tensor(mean + V @ (V.T @ (shift - mean))))
         return net
 
     def fit(self, lpv: PolyLPV, W1, data, *, groups=None) -> CFNN:
@@ -247,7 +250,7 @@ class CFNN:
         self.network_, self.lpv_, self.history_, self.best_epoch_ = net, lpv, history, best_epoch
         self.stopped_, self.split_ = stopped, d.split
         self.encoder_ = Encoder(W1, net.numpy_layers(), shift=net.shift.numpy(), scale=net.scale.numpy(),
-                                nx=lpv.nx, trim_exact=net.trim_exact)
+                                nx=lpv.nx, trim_exact=net.trim_exact, linear=net.numpy_linear())
         self.W_ = net.decoder.weight.detach().numpy().copy()
         self.b_ = net.decoder_bias()
         self.seconds_ = time.perf_counter() - start
