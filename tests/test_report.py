@@ -15,7 +15,7 @@ import pytest
 
 from pipeline.study.config import load_config
 from pipeline.study.findings import findings
-from pipeline.study.plots import plot_coverage, plot_gamma
+from pipeline.study.plots import plot_coverage, plot_falsification, plot_gamma
 from pipeline.study.report import configuration, write_report
 from pipeline.study.results import delta_e_bound
 
@@ -129,7 +129,9 @@ def test_report_md_is_for_a_reader(tmp_path):
     text = paths["md"].read_text()
     assert "None" not in text and "{" not in text and "}" not in text
     assert "**Quick configuration**" in text and "`my.toml`" in text and "changed from the quick preset: iqc.ms" in text
-    assert "iqc.ms also names m = 4, not among the chosen m: not analysed." in text
+    assert "iqc.ms also names m = 4, which are not among the chosen models: not analysed." in text
+    assert ("the IQC analysis (Table III) ran for m = 0, 6, not for m = 1, 2 (the setting iqc.ms limits it)"
+            in text)
     for symbol in ("T_L, V_L", "V_i, L_v", "MD discrepancy", "Delta_E", "gamma", "rho, l", "mu, m", "H"):
         assert f"- **{symbol}**:" in text
     assert "0.1235" in text and "0.123456" not in text            # four significant digits
@@ -204,3 +206,38 @@ def test_finding_iv_blames_a_loose_verification_not_the_solver():
     assert "solver accuracy problem at m = 0" in findings(res)["iv_gamma_with_error_at_least_without"]["reason"]
     res["iqc"]["0-error"]["above_grid_solution"] = False
     assert "solver accuracy problem at m = 0" in findings(res)["iv_gamma_with_error_at_least_without"]["reason"]
+
+
+def test_report_sentences_say_why_and_compare_the_cfnn_with_its_pca_start(tmp_path):
+    res = results()
+    res["cfnn"][0] |= {"val_loss": res["cfnn"][0]["pca_val_loss"], "affine_pca_val_loss": 1e-4}   # m = 2
+    res["cfnn"][1] |= {"affine_pca_val_loss": 5e-3}                                                # m = 1
+    res["disturbance"]["hinf_by_group_physical"] = {"wind": 12.5, "gust": 30.0}
+    text = write_report(res, load_config(quick=True), tmp_path, quick=True)["md"].read_text()
+    iv = next(line for line in text.splitlines() if line.startswith("- (iv)"))
+    assert "holds: gamma with Delta_E against without: 89.49 against 89.41 at m = 0." in iv
+    assert ("Not checked where there is no pair of verified gammas: at m = 1, 2, the IQC analysis did not run "
+            "for them (iqc.ms); at m = 6, the analysis with Delta_E ended 'timeout', the one without 'verified'"
+            in iv)
+    assert "| 2 | 0.0005 | 0.0011 | 0.001 | 0.0011 | 0.0001 | 32 | 36 | 3 (3; epochs) | 2.0 |" in text
+    assert ("The CFNN starts from the PCA reduction and keeps its best validation epoch, so its V_L is at most "
+            "PCA's. Training lowered it at m = 1 (by 45.45 %); at m = 2 no epoch beat the start, so the CFNN is "
+            "the PCA reduction there. The affine PCA reaches a lower V_L at m = 2") in text
+    assert "- **PCA**: the linear reduction the CFNN starts from" in text
+    assert "| gust | 3.25 | 30 |" in text and "physical units used before" not in text
+
+
+def test_falsification_plot_keeps_its_legend_off_the_curves_and_shows_small_and_tiny_values():
+    res = results()
+    res["sandwich"]["curve"] = [1.67383, 1.67383, 1.67393]          # a change of 1e-4
+    fig = plot_falsification(plt, res)
+    eom, iqc, sandwich = fig.axes
+    assert all(ax.get_legend() is None for ax in fig.axes) and len(fig.legends) == 1
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == ["m = 0", "m = 1", "m = 2", "m = 6", "cmaes (the falsifier)",
+                      "Monte Carlo (same budget)"]
+    assert eom.get_yscale() == "log"         # eom bounds from 0.0101 to 0.1235: Monte Carlo's curves visible
+    assert sandwich.yaxis.get_major_formatter().get_useOffset() is False
+    low, high = sandwich.get_ylim()
+    assert low == pytest.approx(0.95 * 1.67393) and high == pytest.approx(1.05 * 1.67393)
+    plt.close(fig)

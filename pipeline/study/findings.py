@@ -112,6 +112,20 @@ def _best_index(curve) -> int:
     return int(np.argmax(np.asarray(curve, float) >= curve[-1])) + 1
 
 
+#: why an m has no pair of verified gammas, by the status of its analyses (with, without Delta_E)
+_STATUS_WHY = {"not analysed": "the IQC analysis did not run for them (iqc.ms)",
+               "infeasible": "the IQC analysis found no certificate of robust stability, with Delta_E or without",
+               "timeout": "the IQC analysis ran past its time limit (iqc.timeout_s)",
+               "failed": "the IQC analysis failed (Table III says why)"}
+
+
+def _why_unverified(pair: tuple[str, str]) -> str:
+    """Why an m with analyses of status ``(with, without)`` Delta_E has no two verified gammas."""
+    if pair[0] == pair[1] and pair[0] in _STATUS_WHY:
+        return _STATUS_WHY[pair[0]]
+    return f"the analysis with Delta_E ended {pair[0]!r}, the one without {pair[1]!r}"
+
+
 def _finding_iv(res: dict) -> dict:
     ms = sorted(res["error_gain"])
     gammas = {m: {"without": iqc_entry(res, m, "nominal")["gamma"], "with": iqc_entry(res, m, "error")["gamma"],
@@ -123,14 +137,14 @@ def _finding_iv(res: dict) -> dict:
     unverified: dict[str, list[int]] = {}
     for m in ms:
         if m not in both:
-            pair = gammas[m]["status_with"], gammas[m]["status_without"]
-            unverified.setdefault(pair[0] if pair[0] == pair[1] else " / ".join(pair), []).append(m)
-    statuses = "; ".join(f"{ms_text(v)}: {k}" for k, v in unverified.items())
+            why = _why_unverified((gammas[m]["status_with"], gammas[m]["status_without"]))
+            unverified.setdefault(why, []).append(m)
+    statuses = "; ".join(f"at {ms_text(v)}, {k}" for k, v in unverified.items())
     if not both:
         return {**out, "holds": None, "reason": "no m has both gammas verified",
-                "text": f"not checked: no m has both gammas verified (status with / without Delta_E: {statuses})"}
+                "text": f"not checked: no m has a verified gamma both with and without Delta_E ({statuses})"}
     listing = ", ".join(f"{sig4(gammas[m]['with'])} against {sig4(gammas[m]['without'])} at m = {m}" for m in both)
-    rest = f"; without both gammas verified (status with / without Delta_E): {statuses}" if statuses else ""
+    rest = f". Not checked where there is no pair of verified gammas: {statuses}" if statuses else ""
     bad = [m for m in both if gammas[m]["with"] < gammas[m]["without"] * (1 - RTOL)]
     if not bad:
         return {**out, "holds": True, "text": f"holds: gamma with Delta_E against without: {listing}{rest}"}

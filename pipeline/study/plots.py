@@ -11,9 +11,14 @@ import numpy as np
 from pipeline.study.results import PAIR_TEXT, PAIRS, iqc_entry, pairs_of, sig4
 
 
-def _integer_m(ax, ms) -> None:
+def _m_label(res: dict) -> str:
+    """The axis label of m, with this run's l."""
+    return f"m (0: linearised model, l = {len(res['lpv']['params'])}: full LPV model)"
+
+
+def _integer_m(ax, ms, res: dict) -> None:
     ax.set_xticks(list(ms))
-    ax.set_xlabel("m (0: linearised, l: full LPV)")
+    ax.set_xlabel(_m_label(res))
 
 
 def _log_if_wide(ax, values, axis: str = "y", span: float = 20.0) -> None:
@@ -47,58 +52,85 @@ def write_plots(res: dict, out: Path) -> list[str]:
     return made
 
 
+def _legend_outside(ax_or_fig, **kwargs) -> None:
+    """A legend to the right of the axes (or figure), where it hides no curve."""
+    ax_or_fig.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
+
+
 def plot_cfnn(plt, res: dict):
     rows = sorted(res["cfnn"], key=lambda r: r["m"])
     m = [r["m"] for r in rows]
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
     for key, label, style, colour in (("train_loss", "CFNN T_L", "o-", "C0"), ("val_loss", "CFNN V_L", "s-", "C1"),
-                                      ("pca_train_loss", "PCA T_L", "o--", "C0"),
-                                      ("pca_val_loss", "PCA V_L", "s--", "C1")):
-        ax.semilogy(m, [r[key] for r in rows], style, color=colour, mfc="none" if "pca" in key else colour,
-                    label=label)
+                                      ("pca_train_loss", "PCA T_L (the CFNN's start)", "o--", "C0"),
+                                      ("pca_val_loss", "PCA V_L (the CFNN's start)", "s--", "C1"),
+                                      ("affine_pca_val_loss", "affine PCA V_L (not exact at trim)", "^:", "0.4")):
+        ys = [r.get(key) for r in rows]
+        if all(y is None for y in ys):
+            continue
+        ax.semilogy(m, [np.nan if y is None else y for y in ys], style, color=colour,
+                    mfc="none" if "pca" in key else colour, label=label)
     ax.set_xticks(m)
     ax.set(xlabel="m (reduced parameters)", ylabel="loss (data term of eq. 13)",
            title=f"CFNN and PCA loss against m (l = {len(res['lpv']['params'])})")
     if len(m) == 1:
         ax.set_xlim(m[0] - 1, m[0] + 1)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    _legend_outside(ax)
     return fig
 
 
 def plot_falsification(plt, res: dict):
+    """Best ratio so far against simulations: per error pair, the falsifier (solid) and Monte Carlo
+    (dashed) for each m, on a log scale where they differ by orders of magnitude; the sandwich's
+    search beside them, without an axis offset."""
+    from matplotlib.lines import Line2D
     errors = res["error_gain"]
     s = res["sandwich"]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    agent = None
     for ax, pair in zip(axes, PAIRS):
         if pair not in pairs_of(errors):
             ax.set_axis_off()
             continue
+        values = []
         for i, (m, entry) in enumerate(sorted(errors.items())):
             e = entry[pair]
-            ax.plot(np.arange(1, len(e["agent_curve"]) + 1), e["agent_curve"], "-", color=f"C{i}",
-                    label=f"m = {m}, {e['agent']}")
-            if e.get("mc_curve"):
-                ax.plot(np.arange(1, len(e["mc_curve"]) + 1), e["mc_curve"], "--", color=f"C{i}",
-                        label=f"m = {m}, Monte Carlo")
+            agent = e["agent"]
+            for key, style in (("agent_curve", "-"), ("mc_curve", "--")):
+                curve = np.asarray(e.get(key) or [], float)
+                if curve.size:
+                    ax.plot(np.arange(1, curve.size + 1), np.where(curve > 0, curve, np.nan), style, color=f"C{i}")
+                    values += list(curve)
+        _log_if_wide(ax, values)
         ax.set(xlabel="simulations", ylabel="best ||delta y|| / ||d|| so far",
-               title=f"Delta_E, {pair} pair ({PAIR_TEXT[pair]})")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
+               title=f"Delta_E, {pair} pair: {PAIR_TEXT[pair]}")
+        ax.grid(True, which="both", alpha=0.3)
     ax = axes[2]
-    ax.plot(np.arange(1, len(s["curve"]) + 1), s["curve"], "-k", label=s["agent"])
+    curve = np.asarray(s["curve"], float)
+    ax.plot(np.arange(1, curve.size + 1), curve, "-k")
+    ax.ticklabel_format(axis="y", useOffset=False, style="plain")
+    if curve.size and curve.max() > 0 and np.ptp(curve) < 0.05 * curve.max():
+        ax.set_ylim(0.95 * curve.max(), 1.05 * curve.max())        # a small change drawn small
+    if curve.size and curve[0] > 0:
+        ax.text(0.98, 0.04, f"first {sig4(curve[0])}, best {sig4(curve.max())} "
+                f"(+{sig4(100 * (curve.max() / curve[0] - 1))} %)", transform=ax.transAxes, ha="right",
+                va="bottom", fontsize=8)
     ax.set(xlabel="simulations", ylabel="best ||output|| / ||d|| so far",
-           title="nonlinear loop's gain (sandwich: lower bound)")
+           title=f"nonlinear loop's gain ({s['agent']}; sandwich: lower bound)")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    handles = [Line2D([], [], color=f"C{i}", label=f"m = {m}") for i, m in enumerate(sorted(errors))]
+    handles += [Line2D([], [], color="k", ls="-", label=f"{agent or 'falsifier'} (the falsifier)"),
+                Line2D([], [], color="k", ls="--", label="Monte Carlo (same budget)")]
     fig.tight_layout()
+    fig.legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 0.93))
     return fig
 
 
 def plot_error_bounds(plt, res: dict):
     errors = res["error_gain"]
     ms = sorted(errors)
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
     values = []
     for pair, colour in zip(PAIRS, ("C0", "C1")):
         if pair not in pairs_of(errors):
@@ -110,13 +142,13 @@ def plot_error_bounds(plt, res: dict):
             values += ys
             ax.plot(ms, [np.nan if y is None else y for y in ys], style, color=colour, mfc="none" if key ==
                     "mc_bound" else colour, label=f"{pair} pair, {who}")
-    _integer_m(ax, ms)
+    _integer_m(ax, ms, res)
     if len(ms) == 1:
         ax.set_xlim(ms[0] - 1, ms[0] + 1)
     _log_if_wide(ax, values)
     ax.set(ylabel="Delta_E bound (max ||delta y|| / ||d||)", title="Delta_E bound against m (Table II)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    _legend_outside(ax)
     return fig
 
 
@@ -146,17 +178,17 @@ def plot_gamma(plt, res: dict):
     ax.axhline(gain, color="k", ls="--", lw=1.2, label=f"falsified lower bound {sig4(gain)} (sandwich)")
     ax.set_xticks(x, [str(m) for m in ms])
     ax.set_xlim(-0.7, len(ms) - 0.3)
-    ax.set_xlabel("m (0: linearised, l: full LPV)")
+    ax.set_xlabel(_m_label(res))
     positive = [h for h in heights if h > 0]
     if positive and max(positive) / min(positive) > 20:
         ax.set_yscale("log")
         ax.set_ylim(min(positive) / 3, max(positive) * 3)
     else:
         ax.set_ylim(0, 1.15 * max(heights))
-    ax.set(ylabel="l2 gain from d to the performance output",
+    ax.set(ylabel=f"l2 gain from d to {'x_bar' if res['system'] == 'uas' else 'y'}",
            title="IQC gamma (upper bound) and the falsified lower bound")
     ax.grid(True, axis="y", which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    _legend_outside(ax)
     return fig
 
 

@@ -43,8 +43,13 @@ GLOSSARY = (
     ("rho, l", "the LPV model's scheduling parameters (variables of the state and input) and their number"),
     ("mu, m", "the m < l reduced parameters of the CFNN (rho ~ rho_hat(mu)); m = 0 is the linearised "
               "model, m = l the full LPV model"),
-    ("T_L, V_L", "the CFNN's training and validation losses: the data term of eq. (13), the mean squared "
-                 "error of the reconstructed rho"),
+    ("T_L, V_L", "the training and validation losses of a reduction: the data term of eq. (13), the mean "
+                 "squared error of the model's state and output when rho is replaced by its reconstruction "
+                 "rho_hat, on the training runs and on whole runs held out"),
+    ("PCA", "the linear reduction the CFNN starts from: rho projected onto its m principal directions, "
+            "through the operating point, so that (like the CFNN) it is exact at trim: rho_hat = 0 there "
+            "and the reduced model equals the linearisation; the affine PCA projects through the data's "
+            "mean instead and is not exact at trim"),
     ("V_i, L_v", "the spread of coverage run i (its squared normalised state deviations summed over its "
                  "samples inside H) and the threshold below which a run is rejected"),
     ("MD discrepancy", "mixture discrepancy of the selected samples in the unit cube of the selection "
@@ -134,22 +139,17 @@ def _markdown(res: dict, found: dict, plots: list[str], run: dict, config: Study
           f"(V_i < L_v), {len(cov['selected'])} selected with {cov['n_samples']} samples "
           f"(MD discrepancy {sig4(disc)} over {', '.join(cov.get('selection_variables', []))}).", ""]
     L += _coverage_lines(cov, res.get("models", {}))
-    L += ["## Table I: CFNN reduction (losses: the data term of eq. (13))", ""]
-    if res["cfnn"]:
-        L += ["| m | T_L | V_L | PCA T_L | PCA V_L | Delta size | PCA Delta size | epochs (best; ended by) | time s |",
-              "|---|---|---|---|---|---|---|---|---|"]
-        for r in sorted(res["cfnn"], key=lambda r: -r["m"]):
-            L.append(f"| {r['m']} | {sig4(r['train_loss'])} | {sig4(r['val_loss'])} | {sig4(r['pca_train_loss'])} "
-                     f"| {sig4(r['pca_val_loss'])} | {sig4(r['delta_size'])} | {sig4(r['pca_delta_size'])} "
-                     f"| {r['epochs']} ({sig4(r.get('best_epoch'))}; {r.get('stopped', '-')}) | {_s(r['seconds'])} |")
-    else:
-        L.append(f"No reduction: the LPV model has l = {len(res['lpv']['params'])} parameter(s).")
+    L += _table_i(res)
     ch = res["choice"]
     analysed = sorted({int(k.split("-")[0]) for k in res["iqc"]})
-    L += ["", f"Chosen m: {', '.join(map(str, ch['chosen']))} (the reduced sizes whose Delta is at most "
-          f"{sig4(ch['rule']['max_ratio'])} times the full LFT's {ch['full_delta_size']}, with m = 0 and m = l); "
-          f"each gets a Delta_E bound (Table II). Analysed by the IQC (iqc.ms): "
-          f"{', '.join(map(str, analysed)) or 'none'}.{_not_chosen(config, ch['chosen'])}", ""]
+    not_analysed = [m for m in ch["chosen"] if m not in analysed]
+    L += ["", f"Chosen models: m = {', '.join(map(str, ch['chosen']))}: the linearised model (m = 0), the full "
+          f"LPV model (m = l) and the reductions whose Delta is no larger than "
+          f"{'the' if ch['rule']['max_ratio'] == 1 else sig4(ch['rule']['max_ratio']) + ' times the'} full LFT's "
+          f"({ch['full_delta_size']}; choice.max_ratio). Each gets a Delta_E bound (Table II); the IQC analysis "
+          f"(Table III) ran for {ms_text(analysed) if analysed else 'none of them'}"
+          + (f", not for {ms_text(not_analysed)} (the setting iqc.ms limits it)" if not_analysed else "")
+          + f".{_not_chosen(config, ch['chosen'])}", ""]
     L += _table_ii(res) + _table_iii(res) + _sandwich(res, found) + _disturbance(res)
     L += ["## Stage times", "", "Seconds of the original computation, also when served from the cache.", "",
           "| stage | seconds | from the cache |", "|---|---|---|"]
@@ -162,10 +162,41 @@ def _markdown(res: dict, found: dict, plots: list[str], run: dict, config: Study
     return "\n".join(L) + "\n"
 
 
+def _table_i(res: dict) -> list[str]:
+    """Table I: the CFNN against the PCA it starts from and the affine PCA, with a sentence on them."""
+    L = ["## Table I: CFNN reduction (losses: the data term of eq. (13))", ""]
+    if not res["cfnn"]:
+        return L + [f"No reduction: the LPV model has l = {len(res['lpv']['params'])} parameter(s)."]
+    L += ["| m | T_L | V_L | PCA T_L | PCA V_L | affine PCA V_L | Delta size | PCA Delta size "
+          "| epochs (best; ended by) | time s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = sorted(res["cfnn"], key=lambda r: -r["m"])
+    for r in rows:
+        L.append(f"| {r['m']} | {sig4(r['train_loss'])} | {sig4(r['val_loss'])} | {sig4(r['pca_train_loss'])} "
+                 f"| {sig4(r['pca_val_loss'])} | {sig4(r.get('affine_pca_val_loss'))} | {sig4(r['delta_size'])} "
+                 f"| {sig4(r['pca_delta_size'])} | {r['epochs']} ({sig4(r.get('best_epoch'))}; "
+                 f"{r.get('stopped', '-')}) | {_s(r['seconds'])} |")
+    better = [r for r in rows if r["val_loss"] < r["pca_val_loss"] * (1 - 1e-6)]
+    same = [r["m"] for r in rows if r not in better]
+    text = ("The CFNN starts from the PCA reduction and keeps its best validation epoch, so its V_L is at "
+            "most PCA's. " + (f"Training lowered it at {ms_text(r['m'] for r in better)} (by "
+                              + ", ".join(f"{sig4(100 * (1 - r['val_loss'] / r['pca_val_loss']))} %" for r in better)
+                              + ")" if better else "Training did not lower it at any m")
+            + (f"; at {ms_text(same)} no epoch beat the start, so the CFNN is the PCA reduction there" if same else "")
+            + ".")
+    affine = [r for r in rows if r.get("affine_pca_val_loss") is not None
+              and r["affine_pca_val_loss"] < r["val_loss"] * (1 - 1e-6)]
+    if affine:
+        text += (f" The affine PCA reaches a lower V_L at {ms_text(r['m'] for r in affine)}: it may shift rho_hat by "
+                 "the data's mean, which a reduction exact at trim cannot; that is what exactness at trim costs "
+                 "on these data.")
+    return L + ["", text]
+
+
 def _not_chosen(config: StudyConfig, chosen: list[int]) -> str:
     """The sentence for the m of ``iqc.ms`` that were not chosen (hence not analysed), if any."""
     missing = sorted(set(config.iqc.ms or ()) - set(chosen))
-    return (f" iqc.ms also names {ms_text(missing)}, not among the chosen m: not analysed." if missing else "")
+    return (f" iqc.ms also names {ms_text(missing)}, which are not among the chosen models: not analysed."
+            if missing else "")
 
 
 def _table_ii(res: dict) -> list[str]:
@@ -253,10 +284,13 @@ def _disturbance(res: dict) -> list[str]:
         L.append(f"| {name} | {unit} | {sig4(scale)} |")
     if dist.get("hinf_by_group"):
         before = dist.get("hinf_by_group_physical", {})
-        L += ["", "H-inf norm of the linear loop from each group of channels of d to x_bar, in these units "
-              "and in the physical units used before (sensor noise in the states' units, turbulence per "
-              "unit variance of its held samples):", "",
-              "| group | H-inf norm (normalised d) | before (physical units) |", "|---|---|---|"]
+        L += ["", "H-inf norm of the linear loop from each group of channels of d to x_bar, with d in the "
+              "normalised units above, and for comparison with d in physical units (sensor noise in the units "
+              "of the measured states, rad/s, m/s, rad and m; turbulence per unit variance of its held "
+              "samples). Normalised, the groups are comparable: a unit of each is a typical intensity. In "
+              "physical units the gain from the sensor noise looks large only because a metre or a radian of "
+              "noise is far beyond its sigma:", "",
+              "| group | H-inf norm (normalised d) | H-inf norm (physical units) |", "|---|---|---|"]
         L += [f"| {g} | {sig4(v)} | {sig4(before[g]) if g in before else '-'} |" for g, v in dist["hinf_by_group"].items()]
     return L + [""]
 
@@ -269,8 +303,9 @@ def _coverage_lines(cov: dict, models: dict) -> list[str]:
               + ", ".join(f"{v} {sig4(f)}" for v, f in cov["range_fraction"].items()) + ".", ""]
     for v, check in (cov.get("rate_check") or {}).items():
         L += [f"Largest increment of {v} per sample over consecutive samples of the selected runs: "
-              f"{sig4(check['rate'])}, beside the kinematics: max |p| dt = {sig4(check['p_max_dt'])}, "
-              f"max |{v}'| dt = {sig4(check['phi_dot_max_dt'])}.", ""]
+              f"{sig4(check['rate'])} rad, against what the kinematics give over one sample, max |p| dt = "
+              f"{sig4(check['p_max_dt'])} and max |{v}'| dt = {sig4(check['phi_dot_max_dt'])} (a check that the "
+              "rate bound given to the IQC is a physical one).", ""]
     rows = [(m, name, b) for m, entry in sorted(models.items(), key=lambda kv: int(kv[0]))
             for name, b in entry.get("bounds", {}).items()]
     if rows:

@@ -38,11 +38,16 @@ from pipeline.error_gain import error_bounds, sandwich_gain, scheduling_limits
 from pipeline.study.cache import StageCache
 from pipeline.study.cases import Case, make_case, state_space_lft
 from pipeline.study.config import StudyConfig
-from pipeline.study.validation import validate
 from pipeline.study.results import delta_e_bound
 from pipeline.study.stages import Stages
+from pipeline.study.validation import validate
 
 log = logging.getLogger("lftgym.pipeline")
+
+
+#: what the CFNN stage computes, part of its cache key: a stage stored before the CFNN started
+#: exactly at PCA (the linear path, pipeline.cfnn.network) is recomputed, not served
+CFNN_METHOD = "linear path, exact PCA start"
 
 
 class Study:
@@ -155,7 +160,7 @@ class Study:
             raise ConfigError(f"cfnn.ms {bad} must satisfy 1 <= m < l = {l}")
         reduced: dict[int, dict] = {}
         for m in ms:
-            reduced[m], _ = self.runner.run(f"cfnn-m{m}", {"m": m, **asdict(cfg.cfnn)},
+            reduced[m], _ = self.runner.run(f"cfnn-m{m}", {"m": m, **asdict(cfg.cfnn), "method": CFNN_METHOD},
                                             lambda m=m: self._cfnn(lpv, W1, runs, m),
                                             {"lpv": k_lpv, "selection": k_sel})
         res["cfnn"] = [{k: v for k, v in r.items() if k != "reduced"} for r in reduced.values()]
