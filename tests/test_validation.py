@@ -74,6 +74,8 @@ def test_choices_and_keywords():
     ({"pair": "small", "foo": 1}, ConfigError, "unknown keyword argument(s) 'foo' for the 'small' pair"),
     ({"kind": "iqc", "foo": 1}, ConfigError, "unknown keyword argument(s) 'foo' for the 'uas' pair"),
     ({"kind": "iqc", "envelope": "big"}, ConfigError, "envelope must be an lftgym.Envelope"),
+    ({"kind": "iqc", "scheduling_bounds": ([0.0], [1j])}, ShapeError, "scheduling_bounds[1] has complex entries"),
+    ({"kind": "iqc", "scheduling_bounds": "ab"}, ConfigError, "scheduling_bounds must be a (lower, upper) pair"),
     ({"pair": "quadrotor"}, ConfigError, "unknown pair 'quadrotor'"),
 ])
 def test_error_gain_constructor_refuses_bad_arguments(kwargs, error, words):

@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from lftgym._checks import check_choice, check_integer, check_keywords, check_seed
+from lftgym._checks import as_finite_array, check_choice, check_integer, check_keywords, check_seed
 from lftgym.envelope import Envelope
 from lftgym.envs.base import FalsificationEnv, SegmentResult
 from lftgym.envs.pairs import ErrorPair, LTIPair, SmallSystemPair
@@ -35,6 +35,12 @@ def make_pair(pair: str | ErrorPair, **kwargs) -> ErrorPair:
         return pair
     if not isinstance(pair, str) or pair not in PAIRS:
         raise ConfigError(f"unknown pair {pair!r:.40}; use 'uas', 'lti', 'small' or an ErrorPair")
+    if kwargs.get("scheduling_bounds") is not None:
+        bounds = kwargs["scheduling_bounds"]
+        if isinstance(bounds, (str, bytes)) or not hasattr(bounds, "__len__") or len(bounds) != 2:
+            raise ConfigError(f"scheduling_bounds must be a (lower, upper) pair of arrays, got {bounds!r:.40}")
+        kwargs["scheduling_bounds"] = tuple(as_finite_array(b, f"scheduling_bounds[{i}]", ndim=1)
+                                            for i, b in enumerate(bounds))
     envelope = kwargs.get("envelope")
     if envelope is not None and not isinstance(envelope, Envelope):
         raise ConfigError(f"envelope must be an lftgym.Envelope (or None for the default), got "
