@@ -25,10 +25,11 @@ MAX_SEED = 2**63 - 1
 
 def as_finite_array(value, name: str, *, last_dim: int | None = None, ndim: int | None = None,
                     dtype=float) -> np.ndarray:
-    """Return ``value`` as a real array, raising :class:`ShapeError` on what cannot be one.
+    """Return ``value`` as a real array: :class:`ConfigError` for entries of the wrong type,
+    :class:`ShapeError` for NaN, inf or a wrong shape.
 
-    Complex entries are refused (their imaginary parts would be dropped silently), as are
-    strings, objects and booleans that are not numbers, NaN, inf and wrong shapes.
+    Complex entries are refused (their imaginary parts would be dropped silently), as are strings
+    and other objects that are not numbers.
 
     Parameters
     ----------
@@ -44,15 +45,15 @@ def as_finite_array(value, name: str, *, last_dim: int | None = None, ndim: int 
     try:
         raw = np.asarray(value)
     except (TypeError, ValueError) as exc:            # ragged nesting
-        raise ShapeError(f"{name} must be an array of real numbers, got {_describe(value)}") from exc
+        raise ConfigError(f"{name} must be an array of real numbers, got {_describe(value)}") from exc
     if raw.dtype.kind == "c":
-        raise ShapeError(f"{name} has complex entries; pass real numbers (the real part, if the "
+        raise ConfigError(f"{name} has complex entries; pass real numbers (the real part, if the "
                          "imaginary parts are rounding)")
     if raw.dtype.kind not in "biuf":
         try:
             raw = np.asarray(value, dtype=dtype)
         except (TypeError, ValueError) as exc:
-            raise ShapeError(f"{name} must be an array of real numbers, got {_describe(value)}") from exc
+            raise ConfigError(f"{name} must be an array of real numbers, got {_describe(value)}") from exc
     arr = raw.astype(dtype, copy=False)
     if ndim is not None and arr.ndim != ndim:
         raise ShapeError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")

@@ -86,8 +86,8 @@ def test_the_presets_pass_and_a_valid_change_is_kept():
 
 
 @pytest.mark.parametrize("overrides, words", [
-    ({"iqc": {"solver": "NOPE"}}, "iqc.solver 'NOPE' is not an installed SDP solver"),
-    ({"iqc": {"solver": "OSQP"}}, "iqc.solver 'OSQP' is not an installed SDP solver"),
+    ({"iqc": {"solver": "NOPE"}}, "iqc.solver 'NOPE' is unknown or not an installed SDP solver"),
+    ({"iqc": {"solver": "OSQP"}}, "iqc.solver 'OSQP' is unknown or not an installed SDP solver"),
     ({"iqc": {"solver": "IPM", "method": "kyp"}}, "frequency route only"),
     ({"iqc": {"poles": [0.5, 0.5]}}, "must be distinct"),
     ({"envelope": {"names": ["p"], "lower": [0.0], "upper": []}}, "equal lengths"),

@@ -67,14 +67,14 @@ def test_choices_and_keywords():
     ({**LTI, "signals": "d0"}, ConfigError, "signals must be a mapping name -> (lower, upper)"),
     ({**LTI, "signals": {"d0": ("a", 1.0)}}, ConfigError, "the lower bound of signal 'd0' must be a real number"),
     ({**LTI, "signals": {"d0": (0.0, float("inf"))}}, ConfigError, "signal 'd0' must be a finite number"),
-    ({**LTI, "reference": ("a", "b", "c", "d")}, ShapeError, "A must be an array of real numbers, got str 'a'"),
-    ({**LTI, "reference": (A + 1e-3j * A, B, C, D)}, ShapeError, "A has complex entries"),
+    ({**LTI, "reference": ("a", "b", "c", "d")}, ConfigError, "A must be an array of real numbers, got str 'a'"),
+    ({**LTI, "reference": (A + 1e-3j * A, B, C, D)}, ConfigError, "A has complex entries"),
     ({**LTI, "model": (A, B, C, [[np.nan]])}, ShapeError, "D contains 1 NaN"),
     ({**LTI, "foo": 1}, ConfigError, "unknown keyword argument(s) 'foo' for the 'lti' pair; it takes reference"),
     ({"pair": "small", "foo": 1}, ConfigError, "unknown keyword argument(s) 'foo' for the 'small' pair"),
     ({"kind": "iqc", "foo": 1}, ConfigError, "unknown keyword argument(s) 'foo' for the 'uas' pair"),
     ({"kind": "iqc", "envelope": "big"}, ConfigError, "envelope must be an lftgym.Envelope"),
-    ({"kind": "iqc", "scheduling_bounds": ([0.0], [1j])}, ShapeError, "scheduling_bounds[1] has complex entries"),
+    ({"kind": "iqc", "scheduling_bounds": ([0.0], [1j])}, ConfigError, "scheduling_bounds[1] has complex entries"),
     ({"kind": "iqc", "scheduling_bounds": "ab"}, ConfigError, "scheduling_bounds must be a (lower, upper) pair"),
     ({"pair": "quadrotor"}, ConfigError, "unknown pair 'quadrotor'"),
 ])
@@ -120,9 +120,9 @@ def test_reset_and_evaluate_refuse_a_bad_seed_and_keep_good_ones():
 
 # ---------------------------------------------------------------------------------- LTI, LFT, H
 def test_state_space_refuses_complex_matrices_and_a_bad_sample_time():
-    with pytest.raises(ShapeError, match="B has complex entries"):
+    with pytest.raises(ConfigError, match="B has complex entries"):
         StateSpace(A, B.astype(complex), C, D)
-    with pytest.raises(ShapeError, match="C has complex entries"):
+    with pytest.raises(ConfigError, match="C has complex entries"):
         StateSpace(A, B, C * (1 + 0j), D, 0.1)        # complex dtype, even with zero imaginary parts
     for dt, words in ((0.0, r"lie in \(0, inf\)"), (float("nan"), "finite"), ("0.1", "real number")):
         with pytest.raises(ConfigError, match=words):
@@ -133,7 +133,7 @@ def test_state_space_refuses_complex_matrices_and_a_bad_sample_time():
 def test_lft_refuses_complex_data_and_non_integer_sizes():
     G = np.zeros((2 + 1 + 1, 2 + 1 + 1))
     assert LFT(G, nx=2, blocks={"a": 1}, nu=1, ny=1).size == 1
-    with pytest.raises(ShapeError, match="G has complex entries"):
+    with pytest.raises(ConfigError, match="G has complex entries"):
         LFT(G + 1j, nx=2, blocks={"a": 1}, nu=1, ny=1)
     with pytest.raises(ConfigError, match="nx must be an integer, got float 2.0"):
         LFT(G, nx=2.0, blocks={"a": 1}, nu=1, ny=1)

@@ -36,8 +36,8 @@ def check_solver(solver: str, method: str, *, key: str = "solver") -> str:
                               f"use method='frequency' or a cvxpy SDP solver {sdp_solvers()}")
         return name
     if name not in sdp_solvers():
-        raise ConfigError(f"{key} {solver!r} is not an installed SDP solver; use {IPM!r} (the frequency "
-                          f"route's interior-point method) or one of {sdp_solvers()}")
+        raise ConfigError(f"{key} {solver!r} is unknown or not an installed SDP solver; use {IPM!r} (the "
+                          f"frequency route's interior-point method) or one of {sdp_solvers()}")
     return name
 
 
