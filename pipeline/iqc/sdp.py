@@ -4,6 +4,7 @@ solver, and one cvxpy solve with its status, seconds and message."""
 from __future__ import annotations
 
 import time
+import warnings
 
 import cvxpy as cp
 
@@ -42,12 +43,19 @@ def check_solver(solver: str, method: str, *, key: str = "solver") -> str:
 
 
 def solve_cvxpy(problem: cp.Problem, solver: str, options: dict | None, verbose: bool) -> tuple[str, float, str]:
-    """Solve with :data:`SOLVER_DEFAULTS` under ``options``: ``(status, solver seconds, error message)``."""
+    """Solve with :data:`SOLVER_DEFAULTS` under ``options``: ``(status, solver seconds, error message)``.
+
+    An ``optimal_inaccurate`` status is returned as it is, without cvxpy's warning: the point a
+    solver returns is only a candidate here, which the analysis verifies (back-offs and the
+    whole-circle check) before it reports any gamma, and names the status in its result.
+    """
     opts = dict(SOLVER_DEFAULTS.get(solver, {}))
     opts.update(options or {})
     t0 = time.perf_counter()
     try:
-        problem.solve(solver=solver, verbose=verbose, **opts)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
+            problem.solve(solver=solver, verbose=verbose, **opts)
     except cp.error.SolverError as exc:
         return "solver_error", time.perf_counter() - t0, str(exc)
     stats = problem.solver_stats
