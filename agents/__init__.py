@@ -7,10 +7,11 @@ stable-baselines3) only when they are made.
 
 from __future__ import annotations
 
+import inspect
 from importlib import import_module
 
 from agents.base import Agent, BudgetExceeded, CountingEvaluator, Evaluation, FalsificationResult
-from lftgym.errors import ConfigError
+from lftgym.errors import ConfigError, LftgymError
 
 _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "monte-carlo": ("agents.monte_carlo", "MonteCarlo", {}),
@@ -43,14 +44,34 @@ def make(name: str, **settings) -> Agent:
         ``gradient``; and ``seeded`` (any agent started from a model's worst case).
     **settings
         Keyword arguments of the agent's constructor.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown agent or setting, or a setting that its constructor refuses (a wrong type
+        inside the constructor included): one line naming the agent and the setting.
     """
     if name not in _REGISTRY:
         raise ConfigError(f"unknown agent {name!r}; known agents: {', '.join(NAMES)}")
-    module, cls, fixed = _REGISTRY[name]
+    module, cls_name, fixed = _REGISTRY[name]
     clash = set(fixed) & set(settings)
     if clash:
         raise ConfigError(f"agent {name!r} fixes {sorted(clash)}; use the matching agent name instead")
-    return getattr(import_module(module), cls)(**fixed, **settings)
+    cls = getattr(import_module(module), cls_name)
+    params = inspect.signature(cls).parameters
+    known = [p for p, v in params.items() if p not in fixed and v.kind == v.KEYWORD_ONLY]
+    unknown = sorted(set(settings) - set(known))
+    if unknown and not any(v.kind == v.VAR_KEYWORD for v in params.values()):
+        raise ConfigError(f"agent {name!r} has no setting {', '.join(map(repr, unknown))}; its "
+                          f"settings are {', '.join(known)}")
+    try:
+        return cls(**fixed, **settings)
+    except LftgymError:
+        raise
+    except (TypeError, ValueError, AttributeError) as exc:  # a wrong type the constructor met
+        shown = ", ".join(f"{k}={v!r}" for k, v in settings.items())
+        raise ConfigError(f"agent {name!r} cannot be made with {shown} ({type(exc).__name__}: "
+                          f"{exc}); see help(agents.{module.split('.')[-1]}.{cls_name})") from exc
 
 
 __all__ = ["Agent", "BudgetExceeded", "CountingEvaluator", "Evaluation", "FalsificationResult",

@@ -17,30 +17,18 @@ from typing import Any
 
 import numpy as np
 
+from agents._checks import check_budget, check_int, check_memory, check_seed, evaluations_bytes
 from lftgym.envs.base import check_batch
 from lftgym.errors import ConfigError, LftgymError
+
+__all__ = ["Agent", "BudgetExceeded", "CountingEvaluator", "Evaluation", "FalsificationResult",
+           "check_budget", "check_int", "env_dims", "jsonable"]
 
 PHASES = ("search", "training")
 
 
 class BudgetExceeded(LftgymError, RuntimeError):
     """An agent asked for more simulations than its budget allows."""
-
-
-def check_budget(budget) -> int:
-    """Return ``budget`` as an int, raising :class:`ConfigError` unless it is an integer >= 1."""
-    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)):
-        raise ConfigError(f"budget must be an integer number of simulations, got {budget!r}")
-    if budget < 1:
-        raise ConfigError(f"budget must be at least 1 simulation, got {budget}")
-    return int(budget)
-
-
-def check_int(value, name: str, minimum: int) -> int:
-    """Return ``value`` as an int, raising :class:`ConfigError` unless it is an integer >= ``minimum``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def jsonable(value, *, infinity: float | str = 1e308):
@@ -306,14 +294,45 @@ class Agent(ABC):
         budget : int
             Maximum number of simulations (>= 1), training included.
         seed : int, optional
-            Seed of the agent's randomness; the same seed replays the same result.
+            Seed of the agent's randomness (an integer >= 0); the same seed replays the same
+            result.
+
+        Raises
+        ------
+        ConfigError
+            Before any simulation, for a budget or seed that is not an integer >= 1 (>= 0), or a
+            run that would not fit in the machine's free memory (:meth:`check_run`).
         """
         budget = check_budget(budget)
+        seed = check_seed(seed)
         result = FalsificationResult(agent=self.name, seed=seed, budget=budget,
                                      settings=self.settings())
         evaluator = CountingEvaluator(env, result)
+        self.check_run(evaluator.param_dim, budget)
         self._search(env, evaluator, seed)
         return result
+
+    def memory_bytes(self, param_dim: int, budget: int) -> int:
+        """Estimated peak memory of a run (bytes): its stored simulations, for most agents."""
+        return evaluations_bytes(budget, param_dim)
+
+    def check_run(self, param_dim: int, budget: int, processes: int = 1) -> None:
+        """Refuse, before anything runs, a run that cannot complete on this machine.
+
+        Parameters
+        ----------
+        param_dim, budget : int
+            The env's parameters and the simulations of one run.
+        processes : int
+            Runs side by side (``lftgym workers``), each needing :meth:`memory_bytes`.
+
+        Raises
+        ------
+        ConfigError
+            If the runs need more memory than is free.
+        """
+        check_memory(self.memory_bytes(param_dim, budget), f"a budget of {budget} simulations",
+                     "lower the budget", processes)
 
     @abstractmethod
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:

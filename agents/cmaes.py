@@ -1,146 +1,63 @@
 """CMA-ES falsification on Optuna studies, with IPOP restarts and persistent, shareable storage.
 
 The search is CMA-ES from the ``cmaes`` package (the engine behind Optuna's ``CmaEsSampler``); the
-Optuna study is its record and its meeting point. Each generation is asked locally and simulated as
-ONE batch through ``evaluate``; batches are stored as complete trials, one transaction each
-(``create_new_trial``): a trial's value is the best objective of its batches, its user attribute
-``batches`` lists them, each with its ``generation``, parameter vectors ``x`` and objectives
-``values``; so a killed worker can leave no trial RUNNING and nothing half-written. The CMA-ES state
-is not stored: it is a deterministic function of the study's trials (for each generation, the first
-``popsize`` simulations of its batches, by trial number, then batch order, then position, are
-told), so every resumed run replays the same state from the storage.
+Optuna study is its record and its meeting point (its layout: :mod:`agents.study_records`). Each
+generation is asked locally and simulated as ONE batch through ``evaluate``; batches are stored as
+complete trials, one transaction each, so a killed worker can leave no trial RUNNING and nothing
+half-written. The CMA-ES state is not stored: it is a deterministic function of the study's trials
+(for each generation, the first ``popsize`` simulations of its batches, by trial number, then batch
+order, then position, are told), so every resumed run replays the same state from the storage.
 
 Two ways to write. With ``write_interval_s=0`` (the default) each batch is its own trial, written
-before it is told: several workers may then share a study-run, each reading only the trials it has
-not seen yet, and none after a write that no unread trial precedes. With ``write_interval_s > 0``
-the process must be the study-run's only writer: it tells each batch at once and, once the oldest
-unsaved batch began simulating that long ago, stores the unsaved batches in one trial (the rest at a
-restart, at the end of the run and when a simulation fails), so a kill loses at most the batches
-begun in the last ``write_interval_s`` and the one in flight; a trial of another writer in its
-study-run is a :class:`ConfigError`. ``lftgym workers`` gives each worker its own study, an *island* named
-``NAME.wI`` (:func:`island_name`, :func:`islands`). :func:`stored_evaluations` and
-:func:`study_trials` list what a study and its islands hold.
+before it is told: several processes may then share a study-run, each reading only the trials it
+has not seen yet, and none after a write that no unread trial precedes. With ``write_interval_s >
+0`` the process must be the island's only writer (:class:`~agents.writer_lock.WriterLock` refuses
+a second one before it simulates anything): it tells each batch at once and, once the oldest
+unsaved batch began simulating that long ago, stores the unsaved batches in one trial (the rest at
+a restart, at the end of the run and when a simulation fails). With a spill file
+(:mod:`agents.spill`) each simulated batch is on local disk before it is sent, so neither a kill
+nor an outage of the database loses it: the next run with the same file stores what the storage
+lacks. A write that loses its connection is tried again for ``retry_s`` seconds, and never stores
+a batch twice (each has an id, looked up before a write is repeated).
+
 Optuna 5 ignores ``restart_strategy``, so the IPOP restarts (Auger & Hansen 2005) are ours: when
 a generation has converged or the run has stalled, a new study-run starts at a random point with
 the population multiplied by ``inc_popsize``; the decision is replayed like the state, so workers
-on one study restart together.
+on one study restart together. A study-run is defined by its first trial (the run's settings and
+its start point): the process that finds a study-run without trials (new, or left so by a process
+killed right after creating it) draws the settings, evaluates the start point and stores both in
+one trial; a process that finds trial 0 uses its settings, so all replay one state.
 
-Study-runs are named ``NAME`` (run 0) and ``NAME:ipopK`` (restart K) in one Optuna storage: in memory
-by default; ``sqlite:///file.db`` or ``journal:///path/file.log`` (a journal file) to persist and
-resume; an RDB URL (``postgresql://...``) shared by worker processes on several machines (see
-``python -m agents.workers``; :func:`agents.storage.open_storage` opens them). The process that creates a study-run stores its settings (the user
-attribute ``cmaes``) and evaluates its start point (``generation`` -1) first; the others join it.
+Storages (:func:`agents.storage.open_storage`): in memory by default; ``sqlite:///file.db`` or
+``journal:///path/file.log`` to persist and resume; an RDB URL (``postgresql://...``) shared by
+worker processes on several machines (``python -m agents.workers``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
-import re
+import os
+import secrets
 import time
-from typing import NamedTuple
 
 import numpy as np
 import optuna
 from optuna.study import StudyDirection
 from optuna.trial import TrialState, create_trial
 
-from agents.base import Agent, CountingEvaluator, check_int
-from agents.storage import open_storage, retry
+from agents._checks import (check_bool, check_float, check_int, check_memory, evaluations_bytes)
+from agents.base import Agent, CountingEvaluator
+from agents.spill import Spill
+from agents.storage import RETRY_S, StorageUnavailable, describe, open_storage, retry
+from agents.study_records import (BATCHES, SETTINGS, START, StoredEvaluation, island_name, islands,
+                                  latest_run, run_name, run_settings, stored_evaluations, stored_in,
+                                  study_trials, trial_batches)
+from agents.writer_lock import WriterLock
 from lftgym.errors import ConfigError
 
 __all__ = ["CmaEs", "StoredEvaluation", "island_name", "islands", "latest_run", "run_name",
            "stored_evaluations", "study_trials"]
-
-_ATTR_WAIT_S = 30.0
-_START = -1  # the generation label of a study-run's start point
-_SETTINGS = "cmaes"  # study user attribute: the settings that define a run's CMA-ES state
-_BATCHES = "batches"  # trial user attribute: its batches (generation, parameters, objectives)
-
-
-def run_name(study_name: str, k: int) -> str:
-    """Name of study-run ``k`` (0: the first run, k >= 1: the k-th IPOP restart)."""
-    return study_name if k == 0 else f"{study_name}:ipop{k}"
-
-
-def island_name(study_name: str, index: int) -> str:
-    """Name of island ``index`` of ``study_name`` (the study of worker ``index`` of
-    ``lftgym workers``)."""
-    return f"{study_name}.w{index}"
-
-
-def islands(storage, study_name: str) -> list[str]:
-    """The islands of ``study_name`` in ``storage`` (``study_name`` itself if a single process ran
-    it, then ``study_name.wI`` by index I), each a family of study-runs (see :func:`run_name`)."""
-    names = {s.study_name for s in storage.get_all_studies()}
-    pattern = re.compile(re.escape(study_name) + r"\.w(\d+)")
-    found = sorted((int(m[1]), n) for n in names if (m := pattern.fullmatch(n)))
-    return [study_name] * (study_name in names) + [n for _, n in found]
-
-
-def _study_id(storage, name: str) -> int | None:
-    """The id of study ``name`` in ``storage``, ``None`` if there is none."""
-    try:
-        return storage.get_study_id_from_name(name)
-    except KeyError:
-        return None
-
-
-def latest_run(storage, study_name: str) -> int:
-    """Index of the newest study-run named ``study_name`` (one island, see :func:`islands`) in
-    ``storage``, -1 if there is none."""
-    k = -1
-    while _study_id(storage, run_name(study_name, k + 1)) is not None:
-        k += 1
-    return k
-
-
-def _run_trials(storage, study_name: str, k: int) -> list:
-    """The complete trials of study-run ``k`` of ``study_name``, by trial number."""
-    study_id = storage.get_study_id_from_name(run_name(study_name, k))
-    return storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,))
-
-
-def study_trials(storage, study_name: str) -> list:
-    """All complete trials of every study-run of every island of ``study_name``."""
-    return [t for name in islands(storage, study_name) for k in range(latest_run(storage, name) + 1)
-            for t in _run_trials(storage, name, k)]
-
-
-class StoredEvaluation(NamedTuple):
-    """One stored simulation: its island, study-run, trial, generation, parameters and objective."""
-
-    island: str
-    run: int
-    trial: int
-    generation: int
-    x: list[float]
-    value: float
-
-
-def stored_evaluations(storage, study_name: str) -> list[StoredEvaluation]:
-    """Every simulation stored in the islands of ``study_name``, in replay order within each
-    island (run, trial number, batch in the trial, position in the batch)."""
-    return [e for name in islands(storage, study_name)
-            for e in _stored(storage, name, latest_run(storage, name))]
-
-
-def _stored(storage, name: str, latest: int) -> list[StoredEvaluation]:
-    """Every simulation stored in study-runs 0 to ``latest`` of island ``name``, in replay order."""
-    return [StoredEvaluation(name, k, t.number, b["generation"], x, v)
-            for k in range(latest + 1) for t in _run_trials(storage, name, k)
-            for b in _batches(t, run_name(name, k)) for x, v in zip(b["x"], b["values"])]
-
-
-def _batches(trial, study_name: str) -> list[dict]:
-    """The batches (``generation``, ``x``, ``values``) of a trial written by :class:`CmaEs`."""
-    batches = trial.user_attrs.get(_BATCHES)
-    if not isinstance(batches, list) or not all(
-            isinstance(b, dict) and {"generation", "x", "values"} <= b.keys() for b in batches):
-        raise ConfigError(f"trial {trial.number} of study {study_name!r} holds no CMA-ES batches "
-                          "(it was not written by this version of agents.cmaes); use another study "
-                          "name")
-    return batches
 
 
 def _sub_seed(seed: int | None, *keys: int) -> int | None:
@@ -155,34 +72,66 @@ def _ask_seed(seed: int | None, rng: np.random.Generator, *keys: int) -> int:
     return int(rng.integers(2**31 - 1)) if sub is None else sub
 
 
+def _optimizer(settings: dict, seed: int):
+    """The CMA-ES state at a study-run's start (mean ``(x0 + 1) / 2`` in the unit box)."""
+    from cmaes import CMA, SepCMA  # imported here: the cmaes package imports scipy.stats, ~1 s
+
+    dim = settings["param_dim"]
+    mean = (np.asarray(settings["x0"], dtype=float) + 1.0) / 2.0
+    cls = SepCMA if settings["separable"] and dim > 1 else CMA
+    return cls(mean=mean, sigma=settings["sigma0"], bounds=np.tile([0.0, 1.0], (dim, 1)),
+               seed=seed, n_max_resampling=10 * dim, population_size=settings["popsize"])
+
+
+def _store_once(storage, study_id: int, batches: list[dict], settings: dict | None,
+                wait_s: float, where: str) -> int:
+    """Store ``batches`` (and ``settings``, for a study-run's trial 0) as one complete trial and
+    return its id; a write repeated after a lost connection first looks for the trial holding the
+    first batch's id (the lost answer may have been that of a commit), so none is stored twice."""
+    attrs = {BATCHES: batches, **({SETTINGS: settings} if settings is not None else {})}
+    trial = create_trial(value=max(v for b in batches for v in b["values"]), user_attrs=attrs)
+    tries = 0
+
+    def store() -> int:
+        nonlocal tries
+        if tries:
+            for t in reversed(storage.get_all_trials(study_id, deepcopy=False,
+                                                     states=(TrialState.COMPLETE,))):
+                if t.user_attrs.get(BATCHES, [{}])[0].get("id") == batches[0]["id"]:
+                    return t._trial_id
+        tries += 1
+        return storage.create_new_trial(study_id, trial)
+
+    return retry(store, wait_s, where)
+
+
 class _Run:
     """One study-run: its study, its CMA-ES state replayed from the study's trials, its history.
 
     Parameters
     ----------
-    storage : optuna.storages.BaseStorage
-        The storage (from :func:`open_storage`).
-    study_id, name : int, str
-        The study-run's id and name in ``storage``.
-    k : int
-        Restart index.
-    optimizer : cmaes.CMA or cmaes.SepCMA
-        The CMA-ES state at the run's start (mean ``(x0 + 1) / 2`` in the unit box).
-    x0 : list of float
-        The run's start point in [-1, 1].
-    write_interval_s : float
-        0: store each batch as its own trial before filing it; > 0: file each batch at once and
-        store the batches that have waited this long in one trial (a single writer).
+    agent : CmaEs
+        The agent (its write interval and retry window).
+    storage, study_id, name, k
+        The storage, the study-run's id and name in it, its restart index.
+    settings : dict
+        Its CMA-ES settings (``param_dim``, ``popsize``, ``sigma0``, ``separable``, ``x0``).
+    seed : int
+        The optimizer's sampling seed (reseeded before each ask).
+    spill : Spill, optional
+        Where each simulated batch goes before it is stored.
+    lock : WriterLock
+        The island's lock, checked before each write.
     """
 
-    def __init__(self, storage, study_id: int, name: str, k: int, optimizer, x0,
-                 write_interval_s: float) -> None:
-        self.storage, self.study_id, self.name = storage, study_id, name
-        self.k, self.optimizer, self.x0 = k, optimizer, x0
-        self.write_interval_s = write_interval_s
-        self.popsize = int(optimizer.population_size)
+    def __init__(self, agent: CmaEs, storage, study_id: int, name: str, k: int, settings: dict,
+                 seed: int, spill: Spill | None, lock: WriterLock) -> None:
+        self.storage, self.study_id, self.name, self.k = storage, study_id, name, k
+        self.write_interval_s, self.retry_s = agent.write_interval_s, agent.retry_s
+        self.where = describe(storage)
+        self.spill, self.lock, self.seed = spill, lock, seed
+        self._adopt(settings)
         self.n_seen = 0  # trials of the study already filed (numbers 0 .. n_seen - 1)
-        self.pending: dict[int, list[tuple[np.ndarray, float]]] = {}  # generation -> (x, value)
         self.unsaved: list[dict] = []  # batches not stored yet (already filed if buffered)
         self.unsaved_since = 0.0  # time.monotonic() when the oldest unsaved batch began simulating
         self.shared = False  # another process was found writing to this (buffered) study-run
@@ -190,54 +139,83 @@ class _Run:
         self.asks = 0  # generations asked by this process (a new sampling seed each time)
         self.converged = False
 
+    def _adopt(self, settings: dict) -> None:
+        """Start the CMA-ES state from ``settings`` (nothing filed or told yet)."""
+        self.settings = settings
+        self.optimizer = _optimizer(settings, self.seed)
+        self.x0 = settings["x0"]
+        self.popsize = int(settings["popsize"])
+        self.pending: dict[int, list[tuple[np.ndarray, float]]] = {}  # generation -> (x, value)
+
+    def _retry(self, op, wait_s: float | None = None):
+        return retry(op, self.retry_s if wait_s is None else wait_s, self.where)
+
     def _file(self, batch: dict) -> None:
         """File a batch under its generation (unless that one was told already)."""
         if batch["generation"] >= self.optimizer.generation:
             self.pending.setdefault(batch["generation"], []).extend(
                 (np.asarray(x, dtype=float), float(v)) for x, v in zip(batch["x"], batch["values"]))
 
-    def read(self) -> None:
-        """File the batches of the trials written since the last read."""
-        trials = self.storage.get_all_trials(self.study_id, deepcopy=False,
-                                             states=(TrialState.COMPLETE,))
+    def read(self, trials: list | None = None) -> None:
+        """File the batches of the trials written since the last read (``trials``: the study-run's
+        complete trials, if just read). Trial 0 defines the run: a process that found the run
+        empty and lost the race to write it takes trial 0's settings."""
+        if trials is None:
+            trials = self._retry(lambda: self.storage.get_all_trials(
+                self.study_id, deepcopy=False, states=(TrialState.COMPLETE,)))
+        if self.n_seen == 0 and trials:
+            settings = run_settings(trials, self.name)
+            if settings != self.settings:
+                self._adopt(settings)
         for t in trials[self.n_seen:]:
-            for batch in _batches(t, self.name):
+            for batch in trial_batches(t, self.name):
                 self._file(batch)
             self.n_seen += 1
 
     def add(self, params: np.ndarray, values: np.ndarray, generation: int, started: float) -> None:
         """Queue a batch whose simulation began at ``started`` (``time.monotonic()``) for
-        :meth:`write`, and file it at once if buffered."""
-        batch = {"generation": int(generation), "x": [[float(p) for p in x] for x in params],
-                 "values": [float(v) for v in values]}
+        :meth:`write`: spill it, and file it at once if buffered."""
+        batch = {"id": secrets.token_hex(8), "generation": int(generation),
+                 "x": [[float(p) for p in x] for x in params], "values": [float(v) for v in values]}
+        if self.spill is not None:
+            if self.n_seen == 0 and not self.unsaved:
+                self.spill.run(self.k, self.settings)
+            self.spill.batch(self.k, batch)
         if self.write_interval_s > 0:
             self._file(batch)
         if not self.unsaved:
             self.unsaved_since = started
         self.unsaved.append(batch)
 
-    def write(self, force: bool = False) -> bool:
+    def write(self, force: bool = False, wait_s: float | None = None) -> bool:
         """Store the unsaved batches as one complete trial (one transaction) once the oldest began
-        simulating ``write_interval_s`` ago (or with ``force``). Returns whether every stored trial
-        is filed (else :meth:`read`, which only an unbuffered writer needs).
+        simulating ``write_interval_s`` ago (or with ``force``); trial 0 also stores the run's
+        settings. Returns whether every stored trial is filed (else :meth:`read`, which only an
+        unbuffered writer needs).
 
         Raises
         ------
         ConfigError
             For a buffered writer whose trial is not the next one of the study-run: another
             process writes to it too.
+        StorageUnavailable
+            When the database stays unreachable for ``wait_s`` (default the run's ``retry_s``).
         """
         if not self.unsaved or (not force and time.monotonic() - self.unsaved_since
                                 < self.write_interval_s):
             return True
-        batches, self.unsaved = self.unsaved, []
-        trial = create_trial(value=max(v for b in batches for v in b["values"]),
-                             user_attrs={_BATCHES: batches})
-        trial_id = retry(lambda: self.storage.create_new_trial(self.study_id, trial))
+        wait_s = self.retry_s if wait_s is None else wait_s
+        self.lock.check(wait_s)
+        batches = self.unsaved
+        trial_id = _store_once(self.storage, self.study_id, batches,
+                               self.settings if self.n_seen == 0 else None, wait_s, self.where)
         # trial numbers are dense and follow commit order: a trial numbered n_seen has no unread
         # predecessor (Optuna's RDB cache and the in-memory storage know the number of the trial
         # they wrote; the journal reads its file's new lines)
-        number = retry(lambda: self.storage.get_trial_number_from_id(trial_id))
+        number = self._retry(lambda: self.storage.get_trial_number_from_id(trial_id), wait_s)
+        self.unsaved = []
+        if self.spill is not None:
+            self.spill.clear()
         if number == self.n_seen:
             self.n_seen += 1
             if self.write_interval_s == 0:
@@ -261,7 +239,7 @@ class CmaEs(Agent):
     Parameters
     ----------
     popsize : int, optional
-        Population of the first run; default ``4 + floor(3 ln param_dim)``.
+        Population of the first run (at most the budget); default ``4 + floor(3 ln param_dim)``.
     sigma0 : float, optional
         Initial step size in the unit box; default Optuna's (a sixth of the box width).
     x0 : array_like, optional
@@ -280,67 +258,115 @@ class CmaEs(Agent):
     storage : str, optional
         Storage URL or storage object (see :func:`open_storage`); default in memory.
     study_name : str
-        Base name of the study-runs.
+        Base name of the study-runs (the island).
     separable : bool
         Use separable CMA (diagonal covariance), cheaper in high dimension.
     write_interval_s : float
         0 (default): store each batch as its own trial, so several processes may share the study.
-        > 0: this process must be the study's only writer; it stores its batches in one trial once
-        the oldest began simulating ``write_interval_s`` ago, the rest at a restart and at the end.
-
-    Notes
-    -----
-    The settings that define a study-run's CMA-ES state (``popsize``, ``sigma0``, ``x0``,
-    ``separable``) are stored with the run by the process that creates it; a process that joins
-    the run uses the stored ones, so that all workers replay one state.
+        > 0: this process must be the island's only writer; it stores its batches in one trial
+        once the oldest began simulating ``write_interval_s`` ago, the rest at a restart and at
+        the end.
+    spill_file : str or path, optional
+        A local file where each simulated batch goes before it is stored (:mod:`agents.spill`);
+        what it keeps from an earlier run is stored first.
+    retry_s : float
+        How long a write or read waits for a database that went away before the run stops with
+        :class:`~agents.storage.StorageUnavailable`.
     """
 
     name = "cmaes"
 
     def __init__(self, *, popsize: int | None = None, sigma0: float | None = None, x0=None,
                  restarts: bool = True, inc_popsize: int = 2, tol_fun: float = 1e-10,
-                 tol_x: float = 1e-8, patience: int | None = None, storage: str | None = None,
+                 tol_x: float = 1e-8, patience: int | None = None, storage=None,
                  study_name: str = "cmaes", separable: bool = False,
-                 write_interval_s: float = 0.0) -> None:
-        if popsize is not None:
-            check_int(popsize, "popsize", 2)
-        if sigma0 is not None and not sigma0 > 0:
-            raise ConfigError(f"sigma0 must be positive, got {sigma0!r}")
-        self.popsize = popsize
-        self.sigma0 = sigma0
-        self.x0 = None if x0 is None else [float(v) for v in np.ravel(x0)]
-        self.restarts = bool(restarts)
+                 write_interval_s: float = 0.0, spill_file: str | os.PathLike | None = None,
+                 retry_s: float = RETRY_S) -> None:
+        self.popsize = None if popsize is None else check_int(popsize, "popsize", 2)
+        self.sigma0 = None if sigma0 is None else check_float(sigma0, "sigma0", 0.0, open_low=True)
+        if x0 is not None:
+            try:
+                x0 = np.asarray(x0, dtype=float).ravel()
+            except (TypeError, ValueError):
+                raise ConfigError(f"x0 must be a vector of numbers, got {x0!r}") from None
+            if x0.size == 0 or not np.all(np.isfinite(x0)):
+                raise ConfigError(f"x0 must be a non-empty vector of finite numbers, got {x0!r}")
+        self.x0 = None if x0 is None else [float(v) for v in x0]
+        self.restarts = check_bool(restarts, "restarts")
         self.inc_popsize = check_int(inc_popsize, "inc_popsize", 1)
-        self.tol_fun = float(tol_fun)
-        self.tol_x = float(tol_x)
-        self.patience = patience
+        self.tol_fun = check_float(tol_fun, "tol_fun", 0.0)
+        self.tol_x = check_float(tol_x, "tol_x", 0.0)
+        self.patience = None if patience is None else check_int(patience, "patience", 1)
+        if storage is not None and not isinstance(storage, (str, optuna.storages.BaseStorage)):
+            raise ConfigError(f"storage must be a URL or an Optuna storage, got {storage!r}")
         self.storage = storage
+        if not isinstance(study_name, str) or not study_name:
+            raise ConfigError(f"study_name must be a non-empty string, got {study_name!r}")
         self.study_name = study_name
-        self.separable = bool(separable)
-        if not write_interval_s >= 0:
-            raise ConfigError(f"write_interval_s must be >= 0, got {write_interval_s!r}")
-        self.write_interval_s = float(write_interval_s)
+        self.separable = check_bool(separable, "separable")
+        self.write_interval_s = check_float(write_interval_s, "write_interval_s", 0.0, finite=False)
+        if spill_file is not None and not isinstance(spill_file, (str, os.PathLike)):
+            raise ConfigError(f"spill_file must be a path, got {spill_file!r}")
+        self.spill_file = None if spill_file is None else os.fspath(spill_file)
+        self.retry_s = check_float(retry_s, "retry_s", 0.0)
 
-    # -- study-runs -------------------------------------------------------------------------------
+    # -- what a run needs -------------------------------------------------------------------------
     def _popsize(self, dim: int, k: int) -> int:
         base = self.popsize or 4 + math.floor(3 * math.log(dim))
         return int(base * self.inc_popsize**k)
 
-    def _open_run(self, storage, k: int, dim: int, rng, seed: int | None) -> tuple[_Run, bool]:
-        """Create study-run ``k`` (or join it if another process created it).
+    def memory_bytes(self, param_dim: int, budget: int) -> int:
+        """Estimated peak memory of a run (bytes): its stored simulations, and CMA-ES's state at
+        the largest population that a budget can tell (``16 popsize param_dim^2`` in a tell, the
+        ``popsize`` outer products of the rank-mu update; measured) and create (``40 popsize``)."""
+        told = k = 0
+        while self._popsize(param_dim, k) <= budget and (k == 0 or self.inc_popsize > 1):
+            told = self._popsize(param_dim, k)
+            k += 1
+        created = max(self._popsize(param_dim, k), told)
+        return (evaluations_bytes(budget, param_dim) + 16 * told * param_dim**2 + 40 * created
+                + 64 * param_dim**2)
 
-        Returns the run and whether this call created it.
+    def check_run(self, param_dim: int, budget: int, processes: int = 1) -> None:
+        """Refuse a run whose population (when set) exceeds the budget (no generation would
+        complete), whose ``x0`` does not fit the env, or which does not fit in the free memory.
+
+        Raises
+        ------
+        ConfigError
+            Naming the setting.
         """
-        name = run_name(self.study_name, k)
-        if k == 0 and self.x0 is not None and len(self.x0) != dim:
-            raise ConfigError(f"x0 has {len(self.x0)} entries, the env has {dim} parameters")
+        popsize = self._popsize(param_dim, 0)
+        if self.popsize is not None and popsize > budget:
+            raise ConfigError(f"popsize {popsize} exceeds the budget of {budget} simulations: no "
+                              "generation would complete; use a popsize of at most the budget")
+        if self.x0 is not None and len(self.x0) != param_dim:
+            raise ConfigError(f"x0 has {len(self.x0)} entries, the env has {param_dim} parameters")
+        check_memory(self.memory_bytes(param_dim, budget),
+                     f"CMA-ES with popsize {popsize} on {param_dim} parameters and a budget of "
+                     f"{budget} simulations", "lower the popsize or the budget", processes)
+
+    # -- study-runs -------------------------------------------------------------------------------
+    def _retry(self, op, storage):
+        return retry(op, self.retry_s, describe(storage))
+
+    def _run_id(self, storage, name: str) -> tuple[int, bool]:
+        """The id of study-run ``name`` (created if missing) and whether it was created now."""
         try:
-            study_id = storage.create_new_study([StudyDirection.MAXIMIZE], name)
+            return self._retry(lambda: storage.create_new_study([StudyDirection.MAXIMIZE], name),
+                               storage), True
         except optuna.exceptions.DuplicatedStudyError:
-            study_id = retry(lambda: storage.get_study_id_from_name(name))
-            settings = self._wait_settings(storage, study_id, name)
-            created = False
-        else:
+            return self._retry(lambda: storage.get_study_id_from_name(name), storage), False
+
+    def _open_run(self, storage, k: int, dim: int, rng, seed: int | None, spill, lock) -> _Run:
+        """Study-run ``k``: joined from its trial 0, or (new, or left empty by a killed process)
+        with new settings, whose start point the caller evaluates (``run.n_seen == 0``)."""
+        name = run_name(self.study_name, k)
+        study_id, new = self._run_id(storage, name)
+        trials = [] if new else self._retry(lambda: storage.get_all_trials(
+            study_id, deepcopy=False, states=(TrialState.COMPLETE,)), storage)
+        settings = run_settings(trials, name)
+        if settings is None:
             if k == 0 and self.x0 is not None:
                 x0 = np.clip(self.x0, -1.0, 1.0)
             else:
@@ -348,34 +374,35 @@ class CmaEs(Agent):
             settings = {"param_dim": dim, "popsize": self._popsize(dim, k),
                         "sigma0": self.sigma0 or 1.0 / 6.0, "separable": self.separable,
                         "x0": [float(v) for v in x0]}
-            retry(lambda: storage.set_study_user_attr(study_id, _SETTINGS, settings))
-            created = True
         if settings["param_dim"] != dim:
             raise ConfigError(f"study {name!r} searches {settings['param_dim']} parameters but the "
                               f"env has {dim}; use another study name")
-        # imported here: the cmaes package imports scipy.stats, about 1 s
-        from cmaes import CMA, SepCMA
+        run = _Run(self, storage, study_id, name, k, settings, _ask_seed(seed, rng, k), spill, lock)
+        run.read(trials)
+        return run
 
-        mean = (np.asarray(settings["x0"], dtype=float) + 1.0) / 2.0
-        cls = SepCMA if settings["separable"] and dim > 1 else CMA
-        optimizer = cls(mean=mean, sigma=settings["sigma0"], bounds=np.tile([0.0, 1.0], (dim, 1)),
-                        seed=_ask_seed(seed, rng, k), n_max_resampling=10 * dim,
-                        population_size=settings["popsize"])
-        return _Run(storage, study_id, name, k, optimizer, settings["x0"],
-                    self.write_interval_s), created
-
-    @staticmethod
-    def _wait_settings(storage, study_id: int, name: str) -> dict:
-        """The run's settings; the worker that created the run may still be writing them."""
-        deadline = time.monotonic() + _ATTR_WAIT_S
-        while True:
-            settings = retry(lambda: storage.get_study_user_attrs(study_id)).get(_SETTINGS)
-            if settings is not None:
-                return settings
-            if time.monotonic() > deadline:
-                raise ConfigError(f"study {name!r} has no CMA-ES settings (it was not created by "
-                                  "this version of agents.cmaes); use another study name")
-            time.sleep(0.01)
+    def _store_spilled(self, storage, spill: Spill) -> int:
+        """Store the batches that ``spill`` keeps and the storage lacks; returns their simulations."""
+        stored = 0
+        for k, entry in sorted(spill.pending().items()):
+            if not entry["batches"]:
+                continue
+            name = run_name(self.study_name, k)
+            study_id, _ = self._run_id(storage, name)
+            trials = self._retry(lambda: storage.get_all_trials(
+                study_id, deepcopy=False, states=(TrialState.COMPLETE,)), storage)
+            have = {b.get("id") for t in trials for b in trial_batches(t, name)}
+            missing = [b for b in entry["batches"] if b["id"] not in have]
+            if not missing:
+                continue
+            if not trials and entry["settings"] is None:
+                raise ConfigError(f"the spill file {spill.path} keeps batches of study-run {name!r} "
+                                  "but not its settings; move the file away")
+            _store_once(storage, study_id, missing, None if trials else entry["settings"],
+                        self.retry_s, describe(storage))
+            stored += sum(len(b["x"]) for b in missing)
+        spill.clear()
+        return stored
 
     def _should_restart(self, run: _Run, params: np.ndarray, values: np.ndarray, dim: int) -> bool:
         best = run.best_history[-1]
@@ -397,7 +424,7 @@ class CmaEs(Agent):
         ``run.converged`` when the run should restart.
         """
         if read:
-            retry(run.read)
+            run.read()
         opt = run.optimizer
         while not run.converged and len(run.pending.get(opt.generation, ())) >= run.popsize:
             told = run.pending.pop(opt.generation)[: run.popsize]
@@ -417,23 +444,43 @@ class CmaEs(Agent):
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        dim = evaluator.param_dim
         storage = open_storage(self.storage)
-        k = retry(lambda: latest_run(storage, self.study_name))
-        resumed = retry(lambda: len(_stored(storage, self.study_name, k)))  # none to read if new
+        lock = WriterLock(storage, self.study_name, exclusive=self.write_interval_s > 0,
+                          retry_s=self.retry_s)
+        spill = None if self.spill_file is None else Spill(self.spill_file, self.study_name)
+        with lock:
+            try:
+                self._search_island(storage, evaluator, seed, spill, lock)
+            except StorageUnavailable as exc:
+                kept = ("the simulations not stored since its last write are lost (no spill file)"
+                        if spill is None else
+                        f"the {spill.simulations()} simulation(s) not stored are kept in "
+                        f"{spill.path}; run it again with the same spill file (lftgym workers: "
+                        "the same --out) to store them")
+                raise StorageUnavailable(f"{exc}; {kept}") from exc
+            finally:
+                if spill is not None:
+                    spill.close()
+
+    def _search_island(self, storage, evaluator: CountingEvaluator, seed: int | None,
+                       spill: Spill | None, lock: WriterLock) -> None:
+        dim = evaluator.param_dim
+        spilled = 0 if spill is None else self._store_spilled(storage, spill)
+        k = self._retry(lambda: latest_run(storage, self.study_name), storage)
+        resumed = self._retry(lambda: len(stored_in(storage, self.study_name, k)), storage)
         k = max(k, 0)
         if resumed and seed is not None:  # new restart points and samples, not the first run's again
             seed = _sub_seed(seed, resumed)
         rng = np.random.default_rng(seed)
         runs_used: list[_Run] = []
         while evaluator.remaining > 0:
-            run, created = self._open_run(storage, k, dim, rng, seed)
+            run = self._open_run(storage, k, dim, rng, seed, spill, lock)
             runs_used.append(run)
             try:
-                if created:  # the creator evaluates the start point
-                    self._simulate(run, evaluator, np.asarray([run.x0]), _START, dim)
+                if run.n_seen == 0:  # a new (or empty) run: its start point, stored with its settings
+                    self._simulate(run, evaluator, np.asarray([run.x0]), START, dim)
                 else:
-                    self._replay(run, dim)
+                    self._replay(run, dim, read=False)
                 while evaluator.remaining > 0 and not run.converged:
                     n = min(run.popsize, evaluator.remaining)
                     generation = run.optimizer.generation
@@ -441,13 +488,17 @@ class CmaEs(Agent):
                     run.asks += 1
                     params = 2.0 * np.array([run.optimizer.ask() for _ in range(n)]) - 1.0
                     self._simulate(run, evaluator, params, generation, dim)
+                run.write(force=True)  # a restart or the end of the budget: nothing stays unsaved
+            except StorageUnavailable:
+                raise
             except BaseException:  # a failed simulation, Ctrl-C: keep what was simulated before it
                 if not run.shared:
+                    # once, without waiting: an interrupted process must end now (a spill keeps it)
                     with contextlib.suppress(Exception):
-                        run.write(force=True)
+                        run.write(force=True, wait_s=0.0)
                 raise
-            run.write(force=True)  # a restart or the end of the budget: nothing stays unsaved
             k = run.k + 1
         evaluator.result.extras.update(
             study_name=self.study_name, runs=[r.k for r in runs_used],
-            popsizes=[r.popsize for r in runs_used], resumed_simulations=resumed)
+            popsizes=[r.popsize for r in runs_used], resumed_simulations=resumed,
+            spilled_simulations=spilled)

@@ -2,7 +2,10 @@
 
 :func:`open_storage` turns a URL into a storage (its errors are one-line :class:`ConfigError`
 messages); the journal file gets a lock that a killed process cannot leave held and a repair of a
-torn last line; :func:`retry` carries an operation over a database that went away for a while.
+torn last line; :func:`retry` carries an operation over a database that went away for a while and
+raises :class:`StorageUnavailable` when it stays away longer; :func:`check_shared` refuses the
+URLs that several processes cannot share (an in-memory database); :func:`describe` names a
+storage in messages.
 """
 
 from __future__ import annotations
@@ -19,11 +22,11 @@ from typing import Any
 import optuna
 from optuna.storages.journal import JournalFileBackend
 
-from lftgym.errors import ConfigError
+from lftgym.errors import ConfigError, LftgymError
 
-__all__ = ["open_storage", "retry"]
+__all__ = ["RETRY_S", "StorageUnavailable", "check_shared", "describe", "open_storage", "retry"]
 
-_RETRY_S = 60.0  # how long a worker waits for a database that went away
+RETRY_S = 60.0  # how long a worker waits for a database that went away (its default)
 _CREATE_TRIES = 3  # tries to open an RDB storage (the first may lose a race to create its tables)
 
 
@@ -110,7 +113,14 @@ def open_storage(url):
         folder = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(folder):
             raise ConfigError(f"the folder of journal file {path} does not exist; create it first")
-        return optuna.storages.JournalStorage(_JournalFile(path))
+        if os.path.isdir(path):
+            raise ConfigError(f"journal file {path} is a folder; name a file in it, e.g. "
+                              f"journal:///{os.path.join(os.path.abspath(path), 'study.log')}")
+        try:
+            return optuna.storages.JournalStorage(_JournalFile(path))
+        except OSError as exc:
+            raise ConfigError(f"cannot open journal file {path} ({exc.strerror or exc}); choose "
+                              "another file") from None
     if "://" in url:
         # Optuna's cache over an RDB storage (what optuna.create_study puts there too): a read
         # fetches only the trials that are new, and a trial this process wrote is known to it
@@ -151,14 +161,25 @@ def _open_rdb(url: str):
     raise ConfigError(f"cannot open storage {shown}: {first}")
 
 
-def retry(op: Callable[[], Any], wait_s: float = _RETRY_S) -> Any:
+class StorageUnavailable(LftgymError, RuntimeError):
+    """The database stayed unreachable for longer than the retry window."""
+
+
+def retry(op: Callable[[], Any], wait_s: float = RETRY_S, where: str = "the database") -> Any:
     """``op()``, tried again for up to ``wait_s`` seconds while the database cannot be reached.
 
     A database server that restarts (or a network that drops, or a SQLite file locked too long)
     fails the operations in flight with an ``OperationalError`` (Optuna wraps those of a commit in
     a ``StorageInternalError``); the connection pool replaces its dead connections
-    (``pool_pre_ping``), so the worker waits and goes on instead of dying. A commit whose answer
-    was lost with its connection is written again: the one case where a batch can be stored twice.
+    (``pool_pre_ping``), so the worker waits and goes on instead of dying. An ``op`` that writes
+    must find out itself, when called again, whether its first call was committed (the answer of
+    a commit can be lost with its connection; see ``agents.cmaes``).
+
+    Raises
+    ------
+    StorageUnavailable
+        When the connection is still lost after ``wait_s`` seconds: one line naming ``where``,
+        the window and the driver's reason (not Optuna's "invalid data in the commit").
     """
     deadline = time.monotonic() + wait_s
     pause = 0.1
@@ -166,10 +187,30 @@ def retry(op: Callable[[], Any], wait_s: float = _RETRY_S) -> Any:
         try:
             return op()
         except Exception as exc:
-            if not _connection_lost(exc) or time.monotonic() + pause > deadline:
+            if not _connection_lost(exc):
                 raise
+            if time.monotonic() + pause > deadline:
+                raise StorageUnavailable(f"{where} is unreachable ({_reason(exc)}; retried for "
+                                         f"{wait_s:g} s)") from exc
             time.sleep(pause)
             pause = min(2 * pause, 2.0)
+
+
+def _causes(exc: BaseException) -> list[BaseException]:
+    """``exc`` and the exceptions that caused it, newest first (at most 10)."""
+    causes = [exc]
+    while len(causes) < 10 and (causes[-1].__cause__ or causes[-1].__context__):
+        causes.append(causes[-1].__cause__ or causes[-1].__context__)
+    return causes
+
+
+def _reason(exc: BaseException) -> str:
+    """The driver's first line about a lost connection (``connection refused``, ...)."""
+    for c in _causes(exc):
+        orig = getattr(c, "orig", None)
+        if orig is not None:
+            return (str(orig).strip().splitlines() or [type(orig).__name__])[0]
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 def _connection_lost(exc: Exception) -> bool:
@@ -181,7 +222,49 @@ def _connection_lost(exc: Exception) -> bool:
 
     if not isinstance(exc, (OperationalError, optuna.exceptions.StorageInternalError)):
         return False
-    causes = [exc]
-    while len(causes) < 10 and (causes[-1].__cause__ or causes[-1].__context__):
-        causes.append(causes[-1].__cause__ or causes[-1].__context__)
-    return any(isinstance(c, (OperationalError, PendingRollbackError)) for c in causes)
+    return any(isinstance(c, (OperationalError, PendingRollbackError)) for c in _causes(exc))
+
+
+def check_shared(url) -> None:
+    """Refuse a storage that several processes cannot share: in memory, or an in-memory SQLite
+    database (``sqlite://``, ``sqlite:///``, ``sqlite:///:memory:``, ``mode=memory``).
+
+    Raises
+    ------
+    ConfigError
+        Naming the URL and what to use instead.
+    """
+    hint = ("worker processes cannot share an in-memory database (each would get its own and "
+            "its work would be lost); use a file (sqlite:///runs/study.db, "
+            "journal:///runs/study.log) or a database server (postgresql://user@host/db)")
+    if url is None or not isinstance(url, str):
+        if url is None or isinstance(url, optuna.storages.InMemoryStorage):
+            raise ConfigError(f"storage in memory: {hint}")
+        return
+    if url in (":memory:", "memory") or url.startswith(":memory:"):
+        raise ConfigError(f"storage {url!r}: {hint}")
+    if url.startswith("sqlite:"):
+        from sqlalchemy import exc as sa_exc
+        from sqlalchemy.engine import make_url
+
+        try:
+            parsed = make_url(url)
+        except (sa_exc.ArgumentError, ValueError):
+            return  # open_storage says what is wrong with it
+        database = parsed.database or ""
+        if database in ("", ":memory:") or "mode=memory" in url or database.startswith(
+                "file::memory:"):
+            raise ConfigError(f"storage {url!r}: {hint}")
+
+
+def describe(storage) -> str:
+    """A storage's name for messages: its URL without the password, its journal file, or
+    ``in memory``."""
+    backend = getattr(storage, "_backend", storage)
+    engine = getattr(backend, "engine", None)
+    if engine is not None:
+        return engine.url.render_as_string(hide_password=True)
+    journal = getattr(storage, "_backend", None)
+    if isinstance(journal, _JournalFile):
+        return f"journal file {journal._file}"
+    return "the storage in memory"

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
+from optuna.trial import create_trial
 from test_agents_doubles import QuadraticEnv
 
 import agents
@@ -17,6 +18,7 @@ from agents.base import FalsificationResult
 from agents.cmaes import (island_name, islands, latest_run, run_name, stored_evaluations,
                           study_trials)
 from agents.storage import open_storage
+from agents.writer_lock import WriterLock
 from lftgym.errors import ConfigError
 
 TESTS = Path(__file__).resolve().parent
@@ -73,8 +75,8 @@ def test_ipop_restarts_double_the_population(tmp_path):
         first = study.trials[0]
         if first.state == optuna.trial.TrialState.COMPLETE:  # (the last run may be unstarted)
             [batch] = first.user_attrs["batches"]
-            assert batch["x"] == [study.user_attrs["cmaes"]["x0"]] and batch["generation"] == -1
-            assert study.user_attrs["cmaes"]["popsize"] == 4 * 2**k
+            assert batch["x"] == [first.user_attrs["cmaes"]["x0"]] and batch["generation"] == -1
+            assert first.user_attrs["cmaes"]["popsize"] == 4 * 2**k
             checked += 1
     assert checked >= 2
 
@@ -86,19 +88,23 @@ def test_resumed_run_draws_new_restart_points():
     parts = [agents.make("cmaes", storage=storage, study_name="r", popsize=4, tol_x=0.35).run(
         env, budget, seed=1) for budget in (60, 60)]
     assert parts[1].extras["runs"][-1] > parts[0].extras["runs"][-1] >= 1  # restarts in both parts
-    starts = [tuple(storage.get_study_user_attrs(storage.get_study_id_from_name(run_name("r", k)))
-                    ["cmaes"]["x0"]) for k in range(1, parts[1].extras["runs"][-1] + 1)]
+    starts = [tuple(optuna.load_study(study_name=run_name("r", k), storage=storage).trials[0]
+                    .user_attrs["cmaes"]["x0"]) for k in range(1, parts[1].extras["runs"][-1] + 1)]
     assert len(set(starts)) == len(starts) >= 2
 
 
 def test_replay_tells_the_first_popsize_simulations_of_a_generation():
     from cmaes import CMA
-    from optuna.trial import create_trial
 
     storage, dim = optuna.storages.InMemoryStorage(), QuadraticEnv().param_dim
-    agent = agents.make("cmaes", storage=storage, study_name="r", popsize=4, restarts=False)
-    agent.run(QuadraticEnv(), 1, seed=0)  # creates the run and stores its start point
-    study_id = storage.get_study_id_from_name("r")
+    agent = agents.make("cmaes", storage=storage, study_name="r", restarts=False)
+    # the run as its creator leaves it: trial 0 holds its settings and its start point
+    study_id = storage.create_new_study([optuna.study.StudyDirection.MAXIMIZE], "r")
+    start = {"generation": -1, "x": [[0.1] * dim], "values": [-0.06]}
+    settings = {"param_dim": dim, "popsize": 4, "sigma0": 0.2, "separable": False,
+                "x0": [0.1] * dim}
+    storage.create_new_trial(study_id, create_trial(
+        value=-0.06, user_attrs={"cmaes": settings, "batches": [start]}))
     # generation 0 as workers could leave it: a tail of 2 and a full batch in one trial (a
     # buffered writer), then a surplus batch
     rng = np.random.default_rng(5)
@@ -108,12 +114,12 @@ def test_replay_tells_the_first_popsize_simulations_of_a_generation():
                   for xs in trial]
         storage.create_new_trial(study_id, create_trial(
             value=max(v for b in stored for v in b["values"]), user_attrs={"batches": stored}))
-    run, created = agent._open_run(storage, 0, dim, np.random.default_rng(0), 0)
+    lock = WriterLock(storage, "r", exclusive=False)
+    run = agent._open_run(storage, 0, dim, np.random.default_rng(0), 0, None, lock)
     agent._replay(run, dim)
-    assert not created and run.optimizer.generation == 1 and not run.pending
+    assert run.optimizer.generation == 1 and not run.pending
     # told: the tail, then the first 2 of the full batch (in the unit box, objective negated)
-    assert run.n_seen == 3
-    settings = storage.get_study_user_attrs(study_id)["cmaes"]
+    assert run.n_seen == 3 and run.popsize == 4  # the stored settings, not the agent's default
     ref = CMA(mean=(np.asarray(settings["x0"]) + 1.0) / 2.0, sigma=settings["sigma0"],
               bounds=np.tile([0.0, 1.0], (dim, 1)), population_size=4)
     ref.tell([((x + 1.0) / 2.0, float(np.sum(x**2))) for x in np.concatenate(batches)[:4]])
@@ -174,33 +180,44 @@ def test_buffered_run_stores_what_it_evaluated_and_replays_like_one_trial_per_ba
 
 
 class _IntruderEnv(QuadraticEnv):
-    """The quadratic env; its third simulated batch lets another process store a batch in the
-    study ``b`` first."""
+    """The quadratic env; its third simulated batch lets a second agent try the study ``b`` (it
+    must be refused before it simulates anything), then a writer that takes no lock (an older
+    version, a foreign tool) store a trial in it."""
 
     def __init__(self, storage) -> None:
         super().__init__()
-        self.storage, self.calls = storage, 0
+        self.storage, self.calls, self.refusal = storage, 0, None
 
     def evaluate(self, params, *, seed=None, return_info=False):
         self.calls += 1
         if self.calls == 3:
-            agents.make("cmaes", storage=self.storage, study_name="b", popsize=4).run(
-                QuadraticEnv(), 4, seed=9)
+            second = QuadraticEnv()
+            with pytest.raises(ConfigError) as refused:
+                agents.make("cmaes", storage=self.storage, study_name="b", popsize=4).run(
+                    second, 4, seed=9)
+            self.refusal = str(refused.value)
+            study_id = self.storage.get_study_id_from_name("b")
+            batch = {"id": "foreign", "generation": 0, "x": [[0.0] * 6], "values": [0.0]}
+            self.storage.create_new_trial(study_id, create_trial(
+                value=0.0, user_attrs={"batches": [batch]}))
         return super().evaluate(params, seed=seed, return_info=return_info)
 
 
-def test_buffered_writer_that_shares_its_study_is_refused():
+def test_a_second_writer_on_a_buffered_island_is_refused_before_it_simulates():
     storage = optuna.storages.InMemoryStorage()
     agent = agents.make("cmaes", storage=storage, study_name="b", popsize=4,
                         write_interval_s=1e-9)  # buffered, but writes every batch
+    env = _IntruderEnv(storage)
     with pytest.raises(ConfigError, match=r"study 'b' has 1 trial\(s\) that this process did not "
                                           r"write: two writers share it, but a buffered writer"):
-        agent.run(_IntruderEnv(storage), 40, seed=0)
-    # what both wrote is stored, whole: 2 batches of the buffered writer, the intruder's, then
-    # the batch of the buffered writer that found it
+        agent.run(env, 40, seed=0)
+    assert env.refusal.startswith("island 'b' in the storage in memory has a buffered writer")
+    # what was written is stored, whole: 2 batches of the buffered writer, the foreign trial, then
+    # the batch of the buffered writer that found it (the refused agent stored nothing)
     trials = study_trials(storage, "b")
-    assert [len(t.user_attrs["batches"][0]["x"]) for t in trials] == [1, 4, 4, 4]
-    with pytest.raises(ConfigError, match="write_interval_s must be >= 0"):
+    assert [len(t.user_attrs["batches"][0]["x"]) for t in trials] == [1, 4, 1, 4]
+    assert trials[2].user_attrs["batches"][0]["id"] == "foreign"
+    with pytest.raises(ConfigError, match=r"write_interval_s must be a number in \[0, inf\]"):
         agents.make("cmaes", write_interval_s=-1.0)
 
 
@@ -251,7 +268,7 @@ def test_islands_are_listed_and_summed():
     results = {name: agents.make("cmaes", storage=storage, study_name=name, popsize=4,
                                  tol_x=0.35, write_interval_s=1.0).run(env, n, seed=n)
                for name, n in [(island_name("i", 10), 30), ("i", 5), (island_name("i", 2), 50),
-                               ("i.wx", 3), ("i.w2.w0", 3), ("j", 3)]}
+                               ("i.wx", 4), ("i.w2.w0", 4), ("j", 4)]}
     assert islands(storage, "i") == ["i", "i.w2", "i.w10"]  # by index, not by name
     assert latest_run(storage, "i.w2") >= 1  # an island's restarts are its own study-runs
     stored = stored_evaluations(storage, "i")
