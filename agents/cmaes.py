@@ -50,9 +50,10 @@ from agents._checks import (check_bool, check_float, check_int, check_memory, ev
 from agents.base import Agent, CountingEvaluator
 from agents.spill import Spill
 from agents.storage import RETRY_S, StorageUnavailable, describe, open_storage, retry
-from agents.study_records import (BATCHES, SETTINGS, START, StoredEvaluation, island_name, islands,
-                                  latest_run, run_name, run_settings, stored_evaluations, stored_in,
-                                  study_trials, trial_batches)
+from agents.study_records import (BATCHES, SETTINGS, START, StoredEvaluation, find_study,
+                                  island_name, islands, latest_run, run_name, run_settings,
+                                  run_trials, stored_evaluations, stored_in, study_trials,
+                                  trial_batches)
 from agents.writer_lock import WriterLock
 from lftgym.errors import ConfigError
 
@@ -346,6 +347,21 @@ class CmaEs(Agent):
                      f"CMA-ES with popsize {popsize} on {param_dim} parameters and a budget of "
                      f"{budget} simulations", "lower the popsize or the budget", processes)
 
+    def check_island(self, storage, param_dim: int) -> None:
+        """Refuse an island whose stored runs search another number of parameters (ConfigError)."""
+        name = run_name(self.study_name, 0)
+        if self._retry(lambda: find_study(storage, name), storage) is None:
+            return
+        settings = run_settings(self._retry(lambda: run_trials(storage, self.study_name, 0),
+                                            storage), name)
+        self._check_dim(settings, name, param_dim)
+
+    @staticmethod
+    def _check_dim(settings: dict | None, name: str, dim: int) -> None:
+        if settings is not None and settings["param_dim"] != dim:
+            raise ConfigError(f"study {name!r} searches {settings['param_dim']} parameters but the "
+                              f"env has {dim}; use another study name")
+
     # -- study-runs -------------------------------------------------------------------------------
     def _retry(self, op, storage):
         return retry(op, self.retry_s, describe(storage))
@@ -374,9 +390,7 @@ class CmaEs(Agent):
             settings = {"param_dim": dim, "popsize": self._popsize(dim, k),
                         "sigma0": self.sigma0 or 1.0 / 6.0, "separable": self.separable,
                         "x0": [float(v) for v in x0]}
-        if settings["param_dim"] != dim:
-            raise ConfigError(f"study {name!r} searches {settings['param_dim']} parameters but the "
-                              f"env has {dim}; use another study name")
+        self._check_dim(settings, name, dim)
         run = _Run(self, storage, study_id, name, k, settings, _ask_seed(seed, rng, k), spill, lock)
         run.read(trials)
         return run

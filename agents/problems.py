@@ -151,7 +151,30 @@ def problem(name: str) -> Problem:
 
 
 def make_env(spec: str, **kwargs):
-    """An env from a problem name, a registered Gymnasium id or a ``module:callable`` factory."""
+    """An env from a problem name, a registered Gymnasium id or a ``module:callable`` factory.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown spec, or keyword arguments that the env refuses (whatever it raised,
+        in one line).
+    """
+    import gymnasium as gym
+
+    try:
+        return _make_env(spec, kwargs)
+    except ConfigError:
+        raise
+    except (gym.error.Error, TypeError, ValueError, AttributeError, KeyError) as exc:
+        shown = f" with {kwargs}" if kwargs else ""
+        text = (str(exc).strip().splitlines() or [""])[0]
+        raise ConfigError(f"env {spec!r}{shown} cannot be made ({type(exc).__name__}: {text})"
+                          ) from exc
+
+
+def _make_env(spec: str, kwargs: dict):
+    if not isinstance(spec, str) or not spec:
+        raise ConfigError(f"an env spec must be a non-empty string, got {spec!r}")
     if ":" in spec and "/" not in spec:
         module, _, attr = spec.partition(":")
         try:

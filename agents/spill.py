@@ -75,10 +75,30 @@ class Spill:
             self.path.write_bytes(b"")
 
     def close(self) -> None:
-        """Close the file (what it holds stays)."""
+        """Close the file: what it holds stays, an empty file is removed."""
         if self._file is not None:
             self._file.close()
             self._file = None
+        if self.path.exists() and self.path.stat().st_size == 0:
+            self.path.unlink()
+
+    def _records(self) -> list[dict]:
+        """The file's records (without a torn last line)."""
+        if not self.path.exists():
+            return []
+        records = []
+        for number, line in enumerate(self.path.read_text(encoding="utf-8").split("\n")[:-1], 1):
+            try:
+                record = json.loads(line)
+                record["run"] = int(record["run"])
+                if not isinstance(record["island"], str):
+                    raise TypeError
+            except (ValueError, KeyError, TypeError):
+                raise ConfigError(f"line {number} of the spill file {self.path} is not a spilled "
+                                  "batch; move the file away (it is not one of agents.cmaes')"
+                                  ) from None
+            records.append(record)
+        return records
 
     def pending(self) -> dict[int, dict]:
         """What the file keeps: ``{k: {"settings": dict or None, "batches": [batch, ...]}}`` by run.
@@ -88,24 +108,15 @@ class Spill:
         ConfigError
             If the file holds another island's batches, or a line that is not one of its records.
         """
-        if not self.path.exists():
-            return {}
         runs: dict[int, dict] = {}
-        lines = self.path.read_text(encoding="utf-8").split("\n")
-        for number, line in enumerate(lines[:-1], 1):  # the last piece: empty, or a torn line
-            try:
-                record = json.loads(line)
-                island, k = record["island"], int(record["run"])
-            except (ValueError, KeyError, TypeError):
-                raise ConfigError(f"line {number} of the spill file {self.path} is not a spilled "
-                                  "batch; move the file away (it is not one of agents.cmaes')"
-                                  ) from None
-            if island != self.island:
+        for record in self._records():
+            if record["island"] != self.island:
                 raise ConfigError(
-                    f"the spill file {self.path} keeps unsaved simulations of island {island!r}, "
-                    f"not {self.island!r}: run the command that wrote it again (the same --study, "
-                    "--first-worker and --out) to store them, or move the file away")
-            entry = runs.setdefault(k, {"settings": None, "batches": []})
+                    f"the spill file {self.path} keeps unsaved simulations of island "
+                    f"{record['island']!r}, not {self.island!r}: run the command that wrote it "
+                    "again (the same --study, --first-worker and --out) to store them, or move "
+                    "the file away")
+            entry = runs.setdefault(record["run"], {"settings": None, "batches": []})
             if "settings" in record:
                 entry["settings"] = record["settings"]
             if "batch" in record:
@@ -113,5 +124,8 @@ class Spill:
         return runs
 
     def simulations(self) -> int:
-        """Simulations the file keeps."""
-        return sum(len(b["x"]) for run in self.pending().values() for b in run["batches"])
+        """Simulations the file keeps (of any island; 0 for a file that is not a spill file)."""
+        try:
+            return sum(len(r["batch"]["x"]) for r in self._records() if "batch" in r)
+        except (ConfigError, KeyError, TypeError):
+            return 0

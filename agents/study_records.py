@@ -48,7 +48,7 @@ def islands(storage, study_name: str) -> list[str]:
     return [study_name] * (study_name in names) + [n for _, n in found]
 
 
-def study_id(storage, name: str) -> int | None:
+def find_study(storage, name: str) -> int | None:
     """The id of study ``name`` in ``storage``, ``None`` if there is none."""
     try:
         return storage.get_study_id_from_name(name)
@@ -60,7 +60,7 @@ def latest_run(storage, study_name: str) -> int:
     """Index of the newest study-run named ``study_name`` (one island, see :func:`islands`) in
     ``storage``, -1 if there is none."""
     k = -1
-    while study_id(storage, run_name(study_name, k + 1)) is not None:
+    while find_study(storage, run_name(study_name, k + 1)) is not None:
         k += 1
     return k
 

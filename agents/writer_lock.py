@@ -157,6 +157,7 @@ class WriterLock:
         if self._conn is None or self._pg_alive():
             return
         self._conn.invalidate()
+        self._conn.close()
         self._conn = None
         wait_s = self.retry_s if wait_s is None else wait_s
         if not retry(self._pg_take, wait_s, describe(self.storage)):
@@ -166,10 +167,10 @@ class WriterLock:
         """Give the lock back (closing its connection or file)."""
         if self._conn is not None:
             conn, self._conn = self._conn, None
-            try:
-                conn.close()  # the session ends: the server releases its advisory locks
-            except Exception:  # noqa: BLE001  (a dead connection: its locks went with it)
-                pass
+            # closed, not given back to the pool: the session ends, and the server releases its
+            # advisory locks (a dead connection's went with it)
+            conn.invalidate()
+            conn.close()
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None

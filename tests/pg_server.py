@@ -98,12 +98,20 @@ class PostgresServer:
         self._check(self._run(self.bin / "pg_ctl", "-D", self.data, "-l", self.root / "server.log",
                               "-o", options, "-w", "-t", "60", "start"), "pg_ctl start")
 
-    def restart(self, down_s: float = 0.0) -> None:
-        """Stop the server (fast shutdown: open connections are cut), wait ``down_s``, start it."""
+    def pause(self) -> None:
+        """Stop the server (fast shutdown: open connections are cut) until :meth:`resume`."""
         self._check(self._run(self.bin / "pg_ctl", "-D", self.data, "-m", "fast", "-w", "stop"),
                     "pg_ctl stop")
-        time.sleep(down_s)
+
+    def resume(self) -> None:
+        """Start the server again after :meth:`pause`, on the same port and data."""
         self._start()
+
+    def restart(self, down_s: float = 0.0) -> None:
+        """Stop the server, wait ``down_s``, start it."""
+        self.pause()
+        time.sleep(down_s)
+        self.resume()
 
     def stop(self) -> None:
         """Stop the server (fast shutdown) and delete its folder."""

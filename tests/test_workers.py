@@ -114,7 +114,8 @@ def _children(pid: int) -> list[int]:
     return found
 
 
-@pytest.mark.parametrize("kind", ["sqlite", "journal", "postgresql"])
+# (kills on SQLite and PostgreSQL too, and their loss bound: tests/test_faults.py)
+@pytest.mark.parametrize("kind", ["journal"])
 def test_sigkilled_worker_leaves_a_consistent_study_that_continues(kind, tmp_path, request):
     url = {"sqlite": f"sqlite:///{tmp_path}/w.db", "journal": f"journal:///{tmp_path}/w.log",
            "postgresql": None}[kind] or request.getfixturevalue("pg_url")
@@ -147,17 +148,21 @@ def test_sigkilled_worker_leaves_a_consistent_study_that_continues(kind, tmp_pat
     np.testing.assert_array_equal(_island_values(stored, 1 - victim), kept.objectives)
     before = [len(_island_values(stored, i)) for i in range(2)]
     assert 8 <= before[victim] < budget
-    # running the workers again continues the same islands, each from its newest run
+    # running the workers again (the same --out) stores what the victim kept in its spill file,
+    # then continues the same islands, each from its newest run
     newest = [latest_run(open_storage(url), island_name("w", i)) for i in range(2)]
-    again = subprocess.run(_workers_cmd(url, tmp_path / "b", budget=16, extra=interval),
+    again = subprocess.run(_workers_cmd(url, tmp_path / "a", budget=16, extra=interval),
                            capture_output=True, text=True, env=_env(), timeout=300,
                            cwd=TESTS.parent, check=False)
     assert again.returncode == 0, again.stdout + again.stderr
     after = _assert_consistent(url, QuadraticEnv().param_dim)
     for i in range(2):
-        r = FalsificationResult.load(tmp_path / "b" / f"worker-{i}.json")
-        assert r.extras["resumed_simulations"] == before[i] and r.extras["runs"][0] == newest[i]
-        assert len(_island_values(after, i)) == before[i] + 16
+        r = FalsificationResult.load(tmp_path / "a" / f"worker-{i}.json")
+        spilled = r.extras["spilled_simulations"]
+        assert spilled == 0 or i == victim
+        assert r.extras["resumed_simulations"] == before[i] + spilled
+        assert r.extras["runs"][0] == newest[i]
+        assert len(_island_values(after, i)) == before[i] + spilled + 16
         np.testing.assert_array_equal(_island_values(after, i)[-16:], r.objectives)  # stored last
         # no run was started over: each run of the island has at most one start point
         island = [e for e in after if e.island == island_name("w", i)]
