@@ -19,8 +19,12 @@ their curves against simulations compare with the black-box agents'.
 On a shared machine run it with ``OPENBLAS_NUM_THREADS=1``: multi-threaded BLAS on busy cores
 slows the small linear algebra of CMA-ES (e.g. a 140 x 140 ``eigh``) by up to ~100x.
 
-Writes ``runs.csv`` (one row per run), ``summary.csv``, ``table.md``, ``results.json`` (with the
-curves and best parameters) and ``curves-<problem>.png`` to ``--out``, and prints the table.
+Every problem name and agent spec is checked before the first run, and each agent's runs (their
+memory) before a problem's first. Each run is printed as it ends, with its place among all the
+runs and an ETA, and kept in ``runs.jsonl`` at once: the same command run again (after Ctrl-C,
+say) skips the (problem, agent, seed) runs found there. Writes ``runs.csv`` (one row per run),
+``summary.csv``, ``table.md``, ``results.json`` (with the curves and best parameters) and
+``curves-<problem>.png`` to ``--out`` after each problem, and prints the table.
 Examples::
 
     python -m agents.benchmark --quick
@@ -35,14 +39,13 @@ import argparse
 import ast
 import csv
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from agents import NAMES, make
-from agents._cli import run_cli
+from agents._cli import ArgumentParser, run_cli
 from agents.problems import PROBLEMS, problem
 from lftgym._cli import run_command, writable_folder
 from lftgym.errors import ConfigError
@@ -97,43 +100,142 @@ def _median_sims(values: list[int | None]) -> str:
     return "never" if not np.isfinite(med) else f"{med:.0f}"
 
 
-def run_problem(prob, env, agent_specs: list[str], seeds: list[int], budget: int, scaled: set[str],
-                scale: int, threshold_fraction: float, log=print) -> dict:
-    """Run every agent and seed on one problem (a :class:`~agents.problems.Problem` and its env)."""
+def run_key(problem_name: str, label: str, seed: int, budget: int, threshold_fraction: float) -> str:
+    """The identity of one benchmark run, as stored in ``runs.jsonl`` to resume."""
+    return json.dumps([problem_name, label, seed, budget, threshold_fraction])
+
+
+class Progress:
+    """Counts the runs of a benchmark and prints each with its place, the total and an ETA.
+
+    The ETA is the mean wall time of the runs computed in this command times the runs left.
+    """
+
+    def __init__(self, total: int, log=print) -> None:
+        self.total, self.done, self.log = total, 0, log
+        self.computed, self.seconds = 0, 0.0
+
+    def skip(self, n: int) -> None:
+        """``n`` planned runs will not be run (their agent cannot run on the problem)."""
+        self.total -= n
+
+    def __call__(self, text: str, wall: float | None) -> None:
+        """One run ended (``wall``: its seconds if computed now, None if resumed)."""
+        self.done += 1
+        if wall is not None:
+            self.computed += 1
+            self.seconds += wall
+        left = self.total - self.done
+        eta = (f", ETA {_duration(self.seconds / self.computed * left)}" if self.computed and left
+               else "")
+        self.log(f"  [{self.done}/{self.total}{eta}] {text}")
+
+
+def _duration(seconds: float) -> str:
+    minutes, s = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes} min" if hours else f"{minutes} min {s} s" if minutes else f"{s} s"
+
+
+def agent_plan(specs: list[str], budget: int, scaled: set[str], scale: int) -> list[tuple]:
+    """``(spec, name, settings, [(budget, label), ...])`` for each agent spec."""
+    plan = []
+    for spec in specs:
+        name, settings = parse_agent(spec)
+        budgets = [(budget, spec)] + ([(budget * scale, f"{spec} x{scale}")]
+                                      if name in scaled and scale > 1 else [])
+        plan.append((spec, name, settings, budgets))
+    return plan
+
+
+def _agent(name: str, settings: dict, exact: float | None, threshold_fraction: float):
+    """The agent of a run (S-TaLiRo agents get the property ``objective < threshold``)."""
+    kwargs = dict(settings)
+    if name in STALIRO and "spec" not in kwargs and "threshold" not in kwargs:
+        # the property 'objective < threshold'; the benchmark scores falsification itself
+        kwargs["threshold"] = threshold_fraction * exact if exact is not None else 0.0
+        kwargs.setdefault("stop_on_falsification", False)
+    return make(name, **kwargs)
+
+
+def run_problem(prob, env, plan: list[tuple], seeds: list[int], threshold_fraction: float,
+                progress: Progress, finished: dict[str, dict], record, log=print) -> dict:
+    """Run every agent and seed on one problem (a :class:`~agents.problems.Problem` and its env).
+
+    ``finished`` maps :func:`run_key` to the runs of an earlier command (reused, not run again);
+    ``record(key, run)`` keeps each new run as soon as it ends. Every agent's run is checked
+    (:meth:`~agents.base.Agent.check_run`) before the first one starts.
+    """
+    from agents.base import env_dims
+
     name = prob.name
     exact = prob.exact_gain(env)
-    runs = []
-    for spec in agent_specs:
-        agent_name, settings = parse_agent(spec)
+    param_dim = env_dims(env)[0]
+    runs, todo = [], []
+    for spec, agent_name, settings, budgets in plan:
         why = agent_unsupported(prob, env, agent_name, settings)
         if why is not None:
             log(f"  {name:10s} skipping {spec}: {why}")
+            progress.skip(len(budgets) * len(seeds))
             continue
         if agent_name == "seeded" and "model" not in settings:
-            settings["model"] = prob.seed_model()
-        budgets = [budget] + ([budget * scale] if agent_name in scaled and scale > 1 else [])
-        for b in budgets:
-            label = spec + (f" x{scale}" if b != budget else "")
-            for seed in seeds:
-                kwargs = dict(settings)
-                if agent_name in STALIRO and "spec" not in kwargs and "threshold" not in kwargs:
-                    # the property 'objective < threshold'; the benchmark scores falsification itself
-                    kwargs["threshold"] = threshold_fraction * exact if exact is not None else 0.0
-                    kwargs.setdefault("stop_on_falsification", False)
-                start = time.perf_counter()
-                result = make(agent_name, **kwargs).run(env, b, seed=seed)
-                wall = time.perf_counter() - start
-                runs.append({"problem": name, "agent": label, "seed": seed, "budget": b,
-                             "n_simulations": result.n_simulations,
-                             "n_training": result.n_training_simulations,
-                             "best": result.best_objective, "wall_s": wall,
-                             "best_params": result.best_params.tolist(),
-                             "curve": result.curve.tolist()})
-                log(f"  {name:10s} {label:22s} seed {seed}: best {result.best_objective:.6g} "
-                    f"({result.n_simulations} sims, {wall:.1f} s)")
-    best_known = exact if exact is not None else max(r["best"] for r in runs)
+            settings = {**settings, "model": prob.seed_model()}
+        for b, label in budgets:
+            _agent(agent_name, settings, exact, threshold_fraction).check_run(param_dim, b)
+            todo += [(agent_name, settings, b, label, seed) for seed in seeds]
+    for agent_name, settings, b, label, seed in todo:
+        key = run_key(name, label, seed, b, threshold_fraction)
+        if key in finished:
+            run, wall = finished[key], None
+        else:
+            start = time.perf_counter()
+            result = _agent(agent_name, settings, exact, threshold_fraction).run(env, b, seed=seed)
+            wall = time.perf_counter() - start
+            run = {"problem": name, "agent": label, "seed": seed, "budget": b,
+                   "n_simulations": result.n_simulations,
+                   "n_training": result.n_training_simulations, "best": result.best_objective,
+                   "wall_s": wall, "best_params": result.best_params.tolist(),
+                   "curve": result.curve.tolist()}
+            record(key, run)
+        runs.append(run)
+        progress(f"{name:10s} {label:22s} seed {seed}: best {run['best']:.6g} ({run['n_simulations']} "
+                 f"sims, {run['wall_s']:.1f} s)" + ("" if wall is not None else ", finished before"),
+                 wall)
+    best_known = exact if exact is not None else max((r["best"] for r in runs), default=None)
     return {"problem": name, "description": prob.description, "exact": exact,
-            "best_known": best_known, "threshold": threshold_fraction * best_known, "runs": runs}
+            "best_known": best_known,
+            "threshold": None if best_known is None else threshold_fraction * best_known,
+            "runs": runs}
+
+
+class RunStore:
+    """``OUT/runs.jsonl``: each finished run, one JSON line, written as soon as it ends, so a
+    command stopped by Ctrl-C (or a crash) is resumed by the same command: the runs it finished
+    are not run again."""
+
+    def __init__(self, folder: Path) -> None:
+        self.path = folder / "runs.jsonl"
+
+    def load(self) -> dict[str, dict]:
+        """The finished runs by :func:`run_key`; a last line cut short by a kill is cut off."""
+        if not self.path.exists():
+            return {}
+        text = self.path.read_text()
+        if text and not text.endswith("\n"):
+            text = text[: text.rfind("\n") + 1]
+            self.path.write_text(text)
+        finished = {}
+        for line in text.splitlines():
+            try:
+                entry = json.loads(line)
+                finished[entry["key"]] = entry["run"]
+            except (ValueError, KeyError, TypeError):
+                continue
+        return finished
+
+    def record(self, key: str, run: dict) -> None:
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps({"key": key, "run": run}) + "\n")
 
 
 def _runs_by_label(block: dict) -> dict[str, list[dict]]:
@@ -145,7 +247,7 @@ def _runs_by_label(block: dict) -> dict[str, list[dict]]:
 
 
 def summarise(block: dict) -> list[dict]:
-    """One summary row per agent label of a problem block."""
+    """One summary row per agent label of a problem block (none for a block without runs)."""
     known, thr = block["best_known"], block["threshold"]
     rows = []
     for label, runs in _runs_by_label(block).items():
@@ -235,26 +337,37 @@ def write_outputs(blocks: list[dict], out: Path) -> str:
     return table
 
 
-def available_agents(specs: list[str], log=print) -> list[str]:
-    """The agent specs whose optional dependencies are installed (the others skipped with a message)."""
+def available_agents(specs: list[str], log=print, *, explicit: bool = False) -> list[str]:
+    """The agent specs whose optional dependencies are installed; the others are skipped with a
+    message, or, for agents the user named (``explicit``), refused.
+
+    Raises
+    ------
+    ConfigError
+        For an ``explicit`` spec whose dependency is missing, or a spec that cannot be made.
+    """
     keep = []
     for spec in specs:
-        name, _ = parse_agent(spec)
+        name, settings = parse_agent(spec)
         if name.startswith("psy-"):
             from agents.psytaliro import _import_staliro
 
             try:
                 _import_staliro()
-            except ConfigError:
+            except ConfigError as exc:
+                if explicit:
+                    raise ConfigError(f"--agents {spec}: {exc}") from None
                 log(f"skipping {spec}: PSY-TaLiRo is not installed (pip install 'lftgym[psytaliro]')")
                 continue
+        if name in STALIRO and "spec" not in settings:
+            settings.setdefault("threshold", 0.0)  # the benchmark sets it per problem
+        make(name, **settings)  # a setting it refuses ends the command before any run
         keep.append(spec)
     return keep
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m agents.benchmark",
-                                     description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="python -m agents.benchmark", description=__doc__.split("\n")[0])
     parser.add_argument("--problems", nargs="+", default=None,
                         help=f"problems (default: all of {', '.join(PROBLEMS)}; lti-P for any even P)")
     parser.add_argument("--agents", nargs="+", default=None,
@@ -277,47 +390,63 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.seeds, args.budget = min(args.seeds, 3), min(args.budget, 60)
     if args.seeds < 1 or args.budget < 1 or args.scale < 1:
         parser.error("--seeds, --budget and --scale must be at least 1")
+    if not 0 < args.threshold_fraction <= 1:
+        parser.error(f"--threshold-fraction must be in (0, 1], got {args.threshold_fraction}")
     return args
 
 
 def main(argv=None) -> int:
     """Run the benchmark (see the module docstring); returns the exit status.
 
-    The output folder is checked before the first run; the outputs are rewritten after each
-    problem, so Ctrl-C keeps the problems completed.
+    Every problem name and agent spec is checked before the first run (one ``error:`` line,
+    exit status 2), and each agent's runs before the problem's first; each finished run goes to
+    ``runs.jsonl`` at once, and the same command run again (after Ctrl-C, say) skips the runs
+    found there; the other outputs are rewritten after each problem.
     """
     args = parse_args(argv)
-    done: list[str] = []
+    store = RunStore(Path(args.out))
 
     def saved() -> str:
-        return (f"the results of {', '.join(done)} are in {args.out}/" if done else
-                f"nothing was saved (the outputs in {args.out}/ are written after each problem)")
+        n = len(store.load())
+        return (f"{n} finished runs are saved in {store.path}; run the same command again to "
+                "continue from there" if n else f"nothing was saved in {args.out}/")
 
-    return run_command(lambda: _benchmark(args, done), interrupted=saved)
+    return run_command(lambda: _benchmark(args, store), interrupted=saved)
 
 
-def _benchmark(args: argparse.Namespace, done: list[str]) -> int:
+def _benchmark(args: argparse.Namespace, store: RunStore) -> int:
     out = writable_folder(args.out)
+    names = list(args.problems or PROBLEMS)
+    problems = [problem(name) for name in names]  # an unknown name ends it here
+    specs = available_agents(list(args.agents or DEFAULT_AGENTS), explicit=args.agents is not None)
+    if not specs:
+        raise ConfigError("none of the agents can run here; name some with --agents")
     import torch
 
     torch.set_num_threads(1)
-    agents = available_agents(list(args.agents or DEFAULT_AGENTS))
-    blocks = []
-    for name in args.problems or PROBLEMS:
+    plan = agent_plan(specs, args.budget, set(args.scaled), args.scale)
+    seeds = list(range(args.seeds))
+    progress = Progress(len(problems) * len(seeds) * sum(len(b) for *_, b in plan))
+    finished = store.load()
+    if finished:
+        print(f"resuming: the runs already in {store.path} are not run again (delete it to run "
+              "them anew)")
+    blocks, table = [], ""
+    for prob in problems:
         try:
-            prob = problem(name)
             env = prob.make()
-        except (ConfigError, ImportError, AttributeError) as exc:
-            print(f"skipping problem {name}: {exc}")
+        except (ImportError, AttributeError) as exc:
+            print(f"skipping problem {prob.name}: {exc}")
+            progress.skip(len(seeds) * sum(len(b) for *_, b in plan))
             continue
-        print(f"problem {name}")
-        blocks.append(run_problem(prob, env, agents, list(range(args.seeds)), args.budget,
-                                  set(args.scaled), args.scale, args.threshold_fraction))
-        table = write_outputs(blocks, out)  # after each problem: partial runs keep results
-        done.append(name)
+        print(f"problem {prob.name}")
+        block = run_problem(prob, env, plan, seeds, args.threshold_fraction, progress, finished,
+                            store.record)
+        if block["runs"]:
+            blocks.append(block)
+            table = write_outputs(blocks, out)  # after each problem: partial runs keep results
     if not blocks:
-        print("no problem could be run", file=sys.stderr)
-        return 1
+        raise ConfigError("no agent could run on any of the problems (see the lines above)")
     print(table)
     print(f"outputs in {args.out}/")
     return 0

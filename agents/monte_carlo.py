@@ -11,7 +11,8 @@ import warnings
 import numpy as np
 from scipy.stats import qmc
 
-from agents.base import Agent, CountingEvaluator, check_int
+from agents._checks import check_bool, check_int
+from agents.base import Agent, CountingEvaluator
 from lftgym.errors import ConfigError
 
 
@@ -60,7 +61,7 @@ class QuasiRandom(MonteCarlo):
         if method not in self.METHODS:
             raise ConfigError(f"method must be one of {self.METHODS}, got {method!r}")
         self.method = method
-        self.scramble = bool(scramble)
+        self.scramble = check_bool(scramble, "scramble")
 
     def _samples(self, dim: int, seed: int | None):
         engine_cls = qmc.Halton if self.method == "halton" else qmc.Sobol

@@ -39,6 +39,24 @@ def algorithm_class(algo: str):
     return classes[algo]
 
 
+def check_algo_kwargs(algo: str, algo_kwargs) -> dict:
+    """``algo_kwargs`` as a dict, unless it is not one or names a keyword that the SB3 class of
+    ``algo`` does not take (ConfigError naming them and the ones it takes)."""
+    import inspect
+
+    if not isinstance(algo_kwargs, dict):
+        raise ConfigError(f"algo_kwargs must be a dict of keyword arguments of the SB3 class, got "
+                          f"{algo_kwargs!r}")
+    cls = algorithm_class(algo)
+    known = {p for p in inspect.signature(cls.__init__).parameters
+             if not p.startswith("_")} - {"self", "policy", "env"}
+    unknown = sorted(set(algo_kwargs) - known)
+    if unknown:
+        raise ConfigError(f"algo_kwargs: {cls.__name__} takes no {', '.join(map(repr, unknown))}; "
+                          f"it takes {', '.join(sorted(known))}")
+    return dict(algo_kwargs)
+
+
 def check_action_space(algo: str, action_space: spaces.Space) -> None:
     """Raise :class:`ConfigError` if ``algo`` cannot act in ``action_space``."""
     allowed = _ACTION_SPACES[algo]
@@ -129,7 +147,7 @@ class RLAgent(Agent):
         self.train_episodes = train_episodes
         self.deterministic_rollouts = int(deterministic_rollouts)
         self.rollout_noise = float(rollout_noise)
-        self.algo_kwargs = dict(algo_kwargs or {})
+        self.algo_kwargs = check_algo_kwargs(algo, algo_kwargs or {})
         self.device = device
 
     @property
@@ -160,7 +178,13 @@ class RLAgent(Agent):
         cls = algorithm_class(self.algo)
         policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
         kwargs = self._kwargs(n_train, n_segments)
-        model = cls(policy, env, seed=seed, device=self.device, verbose=0, **kwargs)
+        try:
+            model = cls(policy, env, seed=seed, device=self.device, verbose=0, **kwargs)
+        except (AssertionError, TypeError, ValueError) as exc:  # a value SB3 refused
+            text = (str(exc).strip().splitlines() or [""])[0]
+            raise ConfigError(f"algo_kwargs {self.algo_kwargs}: {cls.__name__} cannot be made with "
+                              f"them ({type(exc).__name__}{': ' + text if text else ''}); see "
+                              f"help(stable_baselines3.{cls.__name__})") from exc
         # a logger without outputs: SB3's default makes a folder under /tmp for every model
         from stable_baselines3.common.logger import Logger
         model.set_logger(Logger(folder=None, output_formats=[]))

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.base import Agent, CountingEvaluator, check_int
+from agents._checks import check_bool, check_float, check_int
+from agents.base import Agent, CountingEvaluator
 from agents.stl import Atom, Specification, as_specification
 from lftgym.errors import ConfigError
 
@@ -31,9 +32,14 @@ class _StaliroAgent(Agent):
                               "for the property 'objective < threshold'")
         if spec is not None and threshold is not None:
             raise ConfigError("give either spec or threshold, not both")
-        self.spec = str(spec) if spec is not None else f"objective < {float(threshold)!r}"
+        if spec is not None and not isinstance(spec, (str, Specification)):
+            raise ConfigError(f"spec must be an STL formula (a string) or a Specification, got "
+                              f"{spec!r}")
+        if threshold is not None:
+            threshold = check_float(threshold, "threshold")
+        self.spec = str(spec) if spec is not None else f"objective < {threshold!r}"
         self.threshold = threshold
-        self.stop_on_falsification = bool(stop_on_falsification)
+        self.stop_on_falsification = check_bool(stop_on_falsification, "stop_on_falsification")
         self._spec = (as_specification(spec) if spec is not None
                       else Atom("objective", "<", float(threshold)))
 
@@ -110,10 +116,11 @@ class SimulatedAnnealing(_StaliroAgent):
                  target_acceptance: float = 0.4) -> None:
         super().__init__(spec=spec, threshold=threshold, stop_on_falsification=stop_on_falsification)
         self.batch_size = check_int(batch_size, "batch_size", 1)
-        if not (0 < cooling <= 1 and 0 < step <= 1 and 0 < target_acceptance < 1 and t0 > 0):
-            raise ConfigError("need 0 < cooling <= 1, 0 < step <= 1, 0 < target_acceptance < 1, t0 > 0")
-        self.t0, self.cooling, self.step = float(t0), float(cooling), float(step)
-        self.target_acceptance = float(target_acceptance)
+        self.t0 = check_float(t0, "t0", 0.0, open_low=True)
+        self.cooling = check_float(cooling, "cooling", 0.0, 1.0, open_low=True)
+        self.step = check_float(step, "step", 0.0, 1.0, open_low=True)
+        self.target_acceptance = check_float(target_acceptance, "target_acceptance", 0.0, 1.0,
+                                             open_low=True, open_high=True)
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         rng = np.random.default_rng(seed)
@@ -161,11 +168,10 @@ class CrossEntropy(_StaliroAgent):
                  sigma0: float = 0.7) -> None:
         super().__init__(spec=spec, threshold=threshold, stop_on_falsification=stop_on_falsification)
         self.population = check_int(population, "population", 2)
-        if not (0 < elite_fraction < 1 and 0 < smoothing <= 1 and sigma0 > 0):
-            raise ConfigError("need 0 < elite_fraction < 1, 0 < smoothing <= 1 and sigma0 > 0")
-        self.elite_fraction = float(elite_fraction)
-        self.smoothing = float(smoothing)
-        self.sigma0 = float(sigma0)
+        self.elite_fraction = check_float(elite_fraction, "elite_fraction", 0.0, 1.0, open_low=True,
+                                          open_high=True)
+        self.smoothing = check_float(smoothing, "smoothing", 0.0, 1.0, open_low=True)
+        self.sigma0 = check_float(sigma0, "sigma0", 0.0, open_low=True)
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
         rng = np.random.default_rng(seed)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import inspect
 import json
 import math
 import sys
@@ -29,13 +28,13 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from agents._cli import add_env_arguments, env_from_args, run_cli
+from agents._cli import ArgumentParser, add_env_arguments, env_from_args, json_object, run_cli
 from lftgym._cli import run_command, writable_folder
 from lftgym.errors import ConfigError
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="python -m agents.train", description=__doc__.split("\n")[0])
     add_env_arguments(parser, "lti-8")
     parser.add_argument("--algo", default="ppo", choices=("ppo", "sac", "td3"))
     group = parser.add_mutually_exclusive_group()
@@ -43,7 +42,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     group.add_argument("--timesteps", type=int, help="training decision steps (whole episodes)")
     parser.add_argument("--rollouts", type=int, default=10, help="falsification rollouts after training")
     parser.add_argument("--algo-kwargs", default="{}", help="JSON keyword arguments of the SB3 class")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the training (>= 0)")
     parser.add_argument("--out", required=True, help="output folder")
     args = parser.parse_args(argv)
     if args.episodes is None and args.timesteps is None:
@@ -53,13 +52,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--episodes / --timesteps must be at least 1")
     if args.rollouts < 1:
         parser.error("--rollouts must be at least 1")
+    if args.seed < 0:
+        parser.error(f"--seed must be at least 0, got {args.seed}")
     for option, text in (("--algo-kwargs", args.algo_kwargs), ("--env-kwargs", args.env_kwargs)):
         try:
-            value = json.loads(text)
-        except json.JSONDecodeError as exc:
-            parser.error(f"{option} is not valid JSON ({exc.msg} at character {exc.pos}): {text}")
-        if not isinstance(value, dict):
-            parser.error(f"{option} must be a JSON object such as '{{\"n_steps\": 64}}', got {text}")
+            json_object(text, option)
+        except ConfigError as exc:
+            parser.error(str(exc))
     return args
 
 
@@ -86,16 +85,9 @@ def _train(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     from agents.base import env_dims
-    from agents.rl import RLAgent, algorithm_class
+    from agents.rl import RLAgent, check_algo_kwargs
 
-    algo_kwargs = json.loads(args.algo_kwargs)
-    cls = algorithm_class(args.algo)
-    known = {p for p in inspect.signature(cls.__init__).parameters
-             if not p.startswith("_")} - {"self", "policy", "env"}
-    unknown = sorted(set(algo_kwargs) - known)
-    if unknown:
-        raise ConfigError(f"--algo-kwargs: {cls.__name__} takes no {', '.join(map(repr, unknown))}; "
-                          f"it takes {', '.join(sorted(known))}")
+    algo_kwargs = check_algo_kwargs(args.algo, json.loads(args.algo_kwargs))
     env, env_kwargs = env_from_args(args)
     n_segments = env_dims(env)[1]
     episodes = args.episodes if args.episodes is not None else math.ceil(args.timesteps / n_segments)
@@ -124,16 +116,21 @@ def _train(args: argparse.Namespace) -> int:
 class _EpisodeProgress(gym.Wrapper):
     """A progress bar (tqdm, on stderr) over the training episodes that end in ``step``.
 
-    The rollouts after training run batched on the unwrapped env and are not counted.
+    The bar appears at the first step, so a setting refused before training (by the SB3 class,
+    say) is one line with no bar before it. The rollouts after training run batched on the
+    unwrapped env and are not counted.
     """
 
     def __init__(self, env: gym.Env, total: int, description: str) -> None:
         super().__init__(env)
-        from tqdm import tqdm
-        self.bar = tqdm(total=total, desc=description, unit="episode", file=sys.stderr, mininterval=1.0,
-                        leave=False)
+        self.total, self.description, self.bar = total, description, None
 
     def step(self, action):
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, desc=self.description, unit="episode",
+                            file=sys.stderr, mininterval=1.0, leave=False)
         obs, reward, terminated, truncated, info = self.env.step(action)
         if (terminated or truncated) and self.bar.n < self.bar.total:
             self.bar.update(1)
@@ -143,7 +140,8 @@ class _EpisodeProgress(gym.Wrapper):
         return self
 
     def __exit__(self, *exc) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _plot(obj: np.ndarray, best: np.ndarray, path: Path, title: str) -> None:
