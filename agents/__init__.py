@@ -17,6 +17,7 @@ _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "monte-carlo": ("agents.monte_carlo", "MonteCarlo", {}),
     "quasi-random": ("agents.monte_carlo", "QuasiRandom", {}),
     "cmaes": ("agents.cmaes", "CmaEs", {}),
+    "optuna-cmaes": ("agents.optuna_cmaes", "OptunaCmaEs", {}),
     "staliro-sa": ("agents.staliro", "SimulatedAnnealing", {}),
     "staliro-ce": ("agents.staliro", "CrossEntropy", {}),
     "ppo": ("agents.rl", "RLAgent", {"algo": "ppo"}),
@@ -38,7 +39,8 @@ def make(name: str, **settings) -> Agent:
     Parameters
     ----------
     name : str
-        One of :data:`NAMES`: ``monte-carlo``, ``quasi-random``, ``cmaes``, ``staliro-sa``,
+        One of :data:`NAMES`: ``monte-carlo``, ``quasi-random``, ``cmaes``, ``optuna-cmaes``
+        (Optuna's own CmaEsSampler, the reference for ``cmaes``), ``staliro-sa``,
         ``staliro-ce``, ``ppo``, ``sac``, ``td3``; with the optional extra ``psytaliro``:
         ``psy-uniform``, ``psy-annealing``; on envs with exact gradients: ``power``,
         ``gradient``; and ``seeded`` (any agent started from a model's worst case).

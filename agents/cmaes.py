@@ -98,7 +98,7 @@ def _store_once(storage, study_id: int, batches: list[dict], settings: dict | No
         if tries:
             for t in reversed(storage.get_all_trials(study_id, deepcopy=False,
                                                      states=(TrialState.COMPLETE,))):
-                if t.user_attrs.get(BATCHES, [{}])[0].get("id") == batches[0]["id"]:
+                if next(iter(t.user_attrs.get(BATCHES) or []), {}).get("id") == batches[0]["id"]:
                     return t._trial_id
         tries += 1
         return storage.create_new_trial(study_id, trial)

@@ -6,7 +6,7 @@ For one budget (total simulations) on one problem it measures, each on a fresh s
   its overhead: its wall time less the time spent simulating (the result's evaluation times), per
   simulation and per stored trial (one per batch: a generation, a start point or a tail);
 - ``2 workers``: two spawned processes on one study, ``budget / 2`` each, each on its own island
-  as ``lftgym workers`` runs them, with the workers' default write interval
+  and with its spill file as ``lftgym workers`` runs them, with the workers' default write interval
   (``agents.workers.WRITE_INTERVAL_S``, printed; in memory: each on a storage of its own, the
   floor of every shared storage on this machine): ``search`` is the wall time from a common start
   signal (both imported, env built, storage connection open: process start-up) to the last
@@ -47,9 +47,9 @@ KINDS = ("memory", "journal", "sqlite", "postgresql")
 
 
 def _search_worker(url: str, study: str, env: str, budget: int, index: int, popsize,
-                   interval: float, ready, go, done) -> None:
-    """Worker ``index``, on its island: import and build everything and open the storage, wait for
-    ``go``, time the search."""
+                   interval: float, spill: str, ready, go, done) -> None:
+    """Worker ``index``, on its island and with its spill file as ``lftgym workers`` runs it:
+    import and build everything and open the storage, wait for ``go``, time the search."""
     import cmaes  # noqa: F401  (imported by the first study-run otherwise: process start-up)
 
     import agents
@@ -59,7 +59,7 @@ def _search_worker(url: str, study: str, env: str, budget: int, index: int, pops
 
     e = make_env(env)
     agent = agents.make("cmaes", storage=open_storage(url), study_name=island_name(study, index),
-                        popsize=popsize, write_interval_s=interval)
+                        popsize=popsize, write_interval_s=interval, spill_file=spill)
     ready.put(index)
     go.wait()
     agent.run(e, budget, seed=index)
@@ -74,8 +74,11 @@ def two_worker_search(url: str, args, study: str, interval: float) -> float:
     open_storage(url)  # the tables, once, as `lftgym workers` does
     ctx = mp.get_context("spawn")
     ready, done, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    spills = Path(tempfile.mkdtemp(prefix="bench-spill-"))
     procs = [ctx.Process(target=_search_worker, args=(url, study, args.env, args.budget // 2, i,
-                                                     args.popsize, interval, ready, go, done))
+                                                     args.popsize, interval,
+                                                     str(spills / f"worker-{i}.spill"), ready, go,
+                                                     done))
              for i in range(2)]
     for p in procs:
         p.start()
@@ -86,6 +89,7 @@ def two_worker_search(url: str, args, study: str, interval: float) -> float:
     ends = [done.get(timeout=600) for _ in procs]
     for p in procs:
         p.join()
+    shutil.rmtree(spills, ignore_errors=True)
     if any(p.exitcode for p in procs):
         raise RuntimeError(f"a worker failed on {url}")
     return max(ends) - start

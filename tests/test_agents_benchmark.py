@@ -133,3 +133,24 @@ def test_agents_without_what_they_need_are_skipped_with_a_reason():
     assert benchmark.agent_unsupported(quad, QuadraticEnv(), "cmaes", {}) is None
     lti = problem("lti-8")
     assert benchmark.agent_unsupported(lti, lti.make(), "seeded", {"agent": "power"}) is None
+
+
+def test_optuna_cmaes_is_optunas_own_loop():
+    # Optuna's sampler asked and told one trial at a time by hand takes the same steps (the
+    # same code path: equal to rounding)
+    import optuna
+    from optuna.distributions import FloatDistribution
+
+    env = QuadraticEnv()
+    result = agents.make("optuna-cmaes").run(env, 40, seed=3)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(direction="maximize", sampler=optuna.samplers.CmaEsSampler(
+        seed=3, warn_independent_sampling=False))
+    dists = {f"p{i}": FloatDistribution(-1.0, 1.0) for i in range(env.param_dim)}
+    for _ in range(40):
+        trial = study.ask(dists)
+        x = np.array([[trial.params[f"p{i}"] for i in range(env.param_dim)]])
+        study.tell(trial, float(env.evaluate(x)[0]))
+    np.testing.assert_allclose(result.objectives, [t.value for t in study.trials], rtol=0,
+                               atol=1e-12)
+    assert result.best_objective > 0.9  # it searches (the quadratic's maximum is 1)

@@ -324,3 +324,31 @@ def test_two_worker_processes_lose_no_trial(tmp_path):
     assert "worker 2: 14 simulations" in second.stdout and "worker 0" not in second.stdout
     assert f"study w: 4 islands, {len(trials)} trials holding 56 simulations (28 simulated by " \
            "these workers)" in second.stdout
+
+
+class _LostAnswerStorage(optuna.storages.InMemoryStorage):
+    """An in-memory storage whose every third trial is committed but answered by a lost
+    connection (the server went away after the commit), as a PostgreSQL restart can do."""
+
+    creations = 0
+
+    def create_new_trial(self, study_id, template_trial=None):
+        from sqlalchemy.exc import OperationalError
+
+        trial_id = super().create_new_trial(study_id, template_trial)
+        self.creations += 1
+        if self.creations % 3 == 0:
+            raise OperationalError("COMMIT", {}, Exception("server closed the connection"))
+        return trial_id
+
+
+@pytest.mark.parametrize("interval", [0.0, 1e-9])
+def test_a_write_whose_answer_was_lost_is_not_stored_twice(interval):
+    storage = _LostAnswerStorage()
+    result = agents.make("cmaes", storage=storage, study_name="l", popsize=4, tol_x=0.35,
+                         write_interval_s=interval, retry_s=5.0).run(QuadraticEnv(), 60, seed=0)
+    stored = stored_evaluations(storage, "l")
+    assert storage.creations >= 12  # a trial per batch: several answers were lost
+    np.testing.assert_array_equal([e.value for e in stored], result.objectives)  # each once
+    ids = [b["id"] for t in study_trials(storage, "l") for b in t.user_attrs["batches"]]
+    assert len(ids) == len(set(ids))

@@ -10,6 +10,8 @@ what a fault lost is what the log has and the storage lacks.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import multiprocessing as mp
 import os
@@ -68,10 +70,11 @@ def make_logged_env(log: str, delay: float = DELAY_S) -> LoggedEnv:
 
 
 def _log(path) -> tuple[list[dict], float | None]:
-    """The batches a log holds (each with its rows as tuples) and the last begin time."""
+    """The batches a log holds (each with its rows as tuples) and the last begin time; a last
+    line still being written (or cut by a kill) is left out."""
     batches, last_begin = [], None
     if Path(path).exists():
-        for line in Path(path).read_text().splitlines():
+        for line in Path(path).read_bytes().split(b"\n")[:-1]:
             record = json.loads(line)
             if "begin" in record:
                 last_begin = record["begin"]
@@ -178,57 +181,70 @@ def _assert_island(url: str, study: str) -> list:
 KILLS = 5
 
 
+def check_kill(url: str, folder: Path, i: int, interval: float, rng, delay: float = DELAY_S) -> dict:
+    """Kill a searcher at a random time, check the loss without and with its spill file, store
+    what it kept; returns the kill's record (batches lost without the spill file, the age of the
+    oldest at the kill, batches lost with it)."""
+    log, spill = folder / f"kill{i}.log", str(folder / "k.spill")
+    proc = _CTX.Process(target=_search, args=(url, "k", str(log), spill, 10**6, i, interval),
+                        kwargs={"delay": delay})
+    proc.start()
+    try:
+        _wait_for(lambda: len(_log(log)[0]) >= 3, "the searcher to start")
+        time.sleep(rng.uniform(0.0, 2 * interval))
+        killed = time.monotonic()
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join()
+    batches, last_begin = _log(log)
+    stored = set(_stored_rows(url, "k"))
+    # without the spill file: lost are the last batch and those begun in the write interval
+    # before the batch before it ended (the last one checked for a write)
+    lost = [b for b in batches if not set(b["rows"]) <= stored]
+    assert all(b["t0"] > batches[-2]["t1"] - interval for b in lost if b is not batches[-1])
+    # the next run with the same spill file stores them: only the last batch may be missing,
+    # killed after it was simulated and before it reached the spill file (nothing began since)
+    CmaEs(storage=url, study_name="k", popsize=4, write_interval_s=interval,
+          spill_file=spill).run(LoggedEnv(log=str(folder / f"rerun{i}.log")), 4, seed=100 + i)
+    stored = set(_stored_rows(url, "k"))
+    missing = [b for b in batches if not set(b["rows"]) <= stored]
+    assert missing == [] or (missing == [batches[-1]] and last_begin == batches[-1]["t0"])
+    return {"lost": len(lost), "oldest_s": killed - min((b["t0"] for b in lost), default=killed),
+            "missing": len(missing), "rescued": sum(b is not batches[-1] for b in lost)}
+
+
+def check_island_simulated(url: str, folder: Path, study: str) -> None:
+    """The island is consistent and holds only simulations that the logs in ``folder`` have."""
+    simulated = {r for log in folder.glob("*.log") for b in _log(log)[0] for r in b["rows"]}
+    assert {tuple(e.x) for e in _assert_island(url, study)} <= simulated
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_a_kill_loses_at_most_the_batch_in_flight(kind, tmp_path, request):
     # interval 0.3 s against 10 ms batches: a kill at a random time mostly finds unsaved batches
-    url, interval, rng = _url(kind, tmp_path, request), 0.3, np.random.default_rng(3)
-    spill, logs, rescued = str(tmp_path / "k.spill"), [], 0
-    for i in range(KILLS):
-        log = tmp_path / f"kill{i}.log"
-        logs.append(log)
-        proc = _CTX.Process(target=_search, args=(url, "k", str(log), spill, 10**6, i, interval))
-        proc.start()
-        _wait_for(lambda: len(_log(log)[0]) >= 3, "the searcher to start")
-        time.sleep(rng.uniform(0.0, 2 * interval))
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.join()
-        batches, last_begin = _log(log)
-        stored = set(_stored_rows(url, "k"))
-        # without the spill file: lost are the batches begun in the write interval before the
-        # last batch that was checked for a write ended (the one before the last that ended), and
-        # the last one
-        lost = [b for b in batches if not set(b["rows"]) <= stored]
-        assert all(b["t0"] > batches[-2]["t1"] - interval for b in lost if b is not batches[-1])
-        rescued += sum(b is not batches[-1] for b in lost)
-        # the next run with the same spill file stores them: only the last batch may be missing,
-        # killed after it was simulated and before it reached the spill file (nothing began since)
-        CmaEs(storage=url, study_name="k", popsize=4, write_interval_s=interval,
-              spill_file=spill).run(LoggedEnv(log=str(tmp_path / f"rerun{i}.log")), 4, seed=100 + i)
-        stored = set(_stored_rows(url, "k"))
-        missing = [b for b in batches if not set(b["rows"]) <= stored]
-        assert missing == [] or (missing == [batches[-1]] and last_begin == batches[-1]["t0"])
-    simulated = {r for log in logs + sorted(tmp_path.glob("rerun*.log")) for b in _log(log)[0]
-                 for r in b["rows"]}
-    stored = _assert_island(url, "k")
-    assert {tuple(e.x) for e in stored} <= simulated  # nothing stored that was not simulated
-    assert rescued > 0  # the spill file was needed: the bound would fail without it
+    url, rng = _url(kind, tmp_path, request), np.random.default_rng(3)
+    kills = [check_kill(url, tmp_path, i, 0.3, rng) for i in range(KILLS)]
+    check_island_simulated(url, tmp_path, "k")
+    assert sum(k["rescued"] for k in kills) > 0  # the spill file was needed: without it, lost
 
 
-@pytest.mark.parametrize("step", ["created", "simulated", "spilled", "stored"])
-@pytest.mark.parametrize("kind", KINDS)
-def test_a_kill_while_creating_a_restart_is_completed_by_the_rerun(kind, step, tmp_path, request):
-    url, spill, log = _url(kind, tmp_path, request), str(tmp_path / "h.spill"), tmp_path / "h.log"
+STEPS = ["created", "simulated", "spilled", "stored"]
+
+
+def check_half_created(url: str, folder: Path, step: str) -> None:
+    """Kill a searcher right after ``step`` of creating a restart's study-run; the rerun with
+    its spill file completes the run at once, and loses nothing that reached the spill file."""
+    spill, log = str(folder / "h.spill"), folder / "h.log"
     # tol_x 0.35: the first run converges after a few generations and restarts
     proc = _CTX.Process(target=_search, args=(url, "h", str(log), spill, 10**6, 0, 0.2, step, 0.35))
     proc.start()
     proc.join(timeout=120)
     assert proc.exitcode == -signal.SIGKILL  # it reached the step and died there
-    storage = open_storage(url)
-    assert latest_run(storage, "h") == 1
+    assert latest_run(open_storage(url), "h") == 1
     before, _ = _log(log)
     start = time.monotonic()
     rerun = CmaEs(storage=url, study_name="h", popsize=4, tol_x=0.35, write_interval_s=0.2,
-                  spill_file=spill).run(LoggedEnv(log=str(tmp_path / "rerun.log")), 40, seed=1)
+                  spill_file=spill).run(LoggedEnv(log=str(folder / "rerun.log")), 40, seed=1)
     assert time.monotonic() - start < 20  # no wait for settings that will never come
     assert rerun.n_simulations == 40 and rerun.extras["runs"][0] == 1  # it went on with run 1
     stored = _assert_island(url, "h")
@@ -239,23 +255,35 @@ def test_a_kill_while_creating_a_restart_is_completed_by_the_rerun(kind, step, t
     assert len(stored) == sum(len(b["rows"]) for b in before) - len(missing) + 40
 
 
+@pytest.mark.parametrize("step", STEPS)
 @pytest.mark.parametrize("kind", KINDS)
-def test_a_second_writer_on_a_buffered_island_is_refused_while_the_first_goes_on(
-        kind, tmp_path, request, capsys):
-    url, study = _url(kind, tmp_path, request), island_name("s", 0)
-    log, second = tmp_path / "first.log", tmp_path / "second.log"
+def test_a_kill_while_creating_a_restart_is_completed_by_the_rerun(kind, step, tmp_path, request):
+    check_half_created(_url(kind, tmp_path, request), tmp_path, step)
+
+
+def check_second_writer(url: str, folder: Path) -> None:
+    """A second writer on a buffered island, by the command and by the agent, is refused before
+    it simulates anything; the first one goes on to the end of its budget; nothing is stored
+    twice."""
+    study, log, second = island_name("s", 0), folder / "first.log", folder / "second.log"
     open_storage(url)  # the tables, as the command does before its workers
     # 60 batches of 50 ms: it runs for seconds, long after the second one was refused
-    first = _CTX.Process(target=_search, args=(url, study, str(log), str(tmp_path / "a.spill"),
+    first = _CTX.Process(target=_search, args=(url, study, str(log), str(folder / "a.spill"),
                                                240, 0, 0.1), kwargs={"delay": 0.05})
     first.start()
-    _wait_for(lambda: len(_log(log)[0]) >= 3 and _stored_rows(url, study), "the first writer")
+    try:
+        _wait_for(lambda: len(_log(log)[0]) >= 3 and _stored_rows(url, study), "the first writer")
+    except BaseException:
+        first.kill()
+        raise
     # the command checks the island before it starts a worker: one line, exit status 2
     argv = ["--storage", url, "--study", "s", "--workers", "1", "--budget", "40", "--popsize",
             "4", "--env", "test_faults:make_logged_env", "--env-kwargs",
-            json.dumps({"log": str(second)}), "--out", str(tmp_path / "b")]
-    assert workers.main(argv) == 2
-    err = capsys.readouterr().err
+            json.dumps({"log": str(second)}), "--out", str(folder / "b")]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert workers.main(argv) == 2
+    err = err.getvalue()
     assert err.count("\n") == 1 and err.startswith("error: island 's.w0' in ") and \
         "is being written by another process" in err, err
     # so does the agent itself, before it simulates anything
@@ -269,6 +297,12 @@ def test_a_second_writer_on_a_buffered_island_is_refused_while_the_first_goes_on
     batches, _ = _log(log)
     assert [tuple(e.x) for e in stored] == [r for b in batches for r in b["rows"]]
     assert len(stored) == 240
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_second_writer_on_a_buffered_island_is_refused_while_the_first_goes_on(
+        kind, tmp_path, request):
+    check_second_writer(_url(kind, tmp_path, request), tmp_path)
 
 
 def _workers_command(url: str, out: Path, log: Path, *, budget: int, delay: float = DELAY_S,
@@ -293,13 +327,16 @@ def _both_stored(url: str, proc) -> None:
     _wait_for(ready, "both workers to store batches", timeout=120)
 
 
-def test_an_outage_past_the_retry_window_loses_no_batch(postgres, pg_url, tmp_path):
-    out, log = tmp_path / "out", tmp_path / "w.log"
-    command = _workers_command(pg_url, out, log, budget=10**6,
+def check_outage(postgres, url: str, folder: Path) -> None:
+    """The database stops for longer than the workers' retry window: each worker ends with one
+    line naming the database and its spill file, the parent prints its summary, and the same
+    command run again stores every simulated batch, none twice."""
+    out, log = folder / "out", folder / "w.log"
+    command = _workers_command(url, out, log, budget=10**6,
                                extra=["--retry-window", "2", "--write-interval", "0.2"])
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(), cwd=TESTS.parent)
-    _both_stored(pg_url, proc)
+    _both_stored(url, proc)
     postgres.pause()
     try:
         stdout, stderr = proc.communicate(timeout=120)
@@ -314,32 +351,41 @@ def test_an_outage_past_the_retry_window_loses_no_batch(postgres, pg_url, tmp_pa
     # the parent's summary, although it cannot read the study
     assert lines[-1].startswith("study w: cannot be read now") and "kept in" in lines[-1], stdout
     # the same command again stores what the workers kept, then goes on
-    again = subprocess.run(_workers_command(pg_url, out, tmp_path / "again.log", budget=8),
+    again = subprocess.run(_workers_command(url, out, folder / "again.log", budget=8),
                            capture_output=True, text=True, env=_env(), cwd=TESTS.parent,
                            timeout=300, check=False)
     assert again.returncode == 0, again.stdout + again.stderr
-    stored = [e for i in range(2) for e in _assert_island(pg_url, island_name("w", i))]
+    stored = [e for i in range(2) for e in _assert_island(url, island_name("w", i))]
     rows = [tuple(e.x) for e in stored]
-    simulated = [r for path in (log, tmp_path / "again.log") for b in _log(path)[0] for r in b["rows"]]
+    simulated = [r for path in (log, folder / "again.log") for b in _log(path)[0] for r in b["rows"]]
     assert sorted(rows) == sorted(simulated)  # every simulated batch stored, none twice
     assert not list(out.glob("*.spill"))  # emptied, and removed
 
 
-def test_a_short_outage_is_ridden_out_by_the_same_worker(postgres, pg_url, tmp_path):
-    out, log = tmp_path / "out", tmp_path / "w.log"
+def test_an_outage_past_the_retry_window_loses_no_batch(postgres, pg_url, tmp_path):
+    check_outage(postgres, pg_url, tmp_path)
+
+
+def check_short_outage(postgres, url: str, folder: Path) -> None:
+    """The database stops for 1.5 s, within the retry window: the workers store everything."""
+    out, log = folder / "out", folder / "w.log"
     # 100 batches of 50 ms each: the workers still run when the server is back
-    proc = subprocess.Popen(_workers_command(pg_url, out, log, budget=400, delay=0.05,
+    proc = subprocess.Popen(_workers_command(url, out, log, budget=400, delay=0.05,
                                              extra=["--write-interval", "0.2"]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
                             cwd=TESTS.parent)
-    _both_stored(pg_url, proc)
+    _both_stored(url, proc)
     postgres.restart(down_s=1.5)
     assert proc.poll() is None  # the outage came while they worked
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stdout + stderr
-    stored = stored_evaluations(open_storage(pg_url), "w")
+    stored = stored_evaluations(open_storage(url), "w")
     assert sorted(tuple(e.x) for e in stored) == sorted(r for b in _log(log)[0] for r in b["rows"])
     assert len(stored) == 800 and "800 simulations (800 simulated by these workers)" in stdout
+
+
+def test_a_short_outage_is_ridden_out_by_the_same_worker(postgres, pg_url, tmp_path):
+    check_short_outage(postgres, pg_url, tmp_path)
 
 
 def _alive(pid: int) -> bool:
@@ -356,9 +402,14 @@ def _workers_of(pid: int) -> list[int]:
             if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
 
 
-@pytest.mark.parametrize("how", ["SIGKILL to the parent", "Ctrl-C"])
-def test_workers_end_with_their_parent(how, tmp_path):
-    url, out, log = f"sqlite:///{tmp_path}/o.db", tmp_path / "out", tmp_path / "w.log"
+PARENT_ENDS = ["SIGKILL to the parent", "Ctrl-C"]
+
+
+def check_parent_end(folder: Path, how: str) -> None:
+    """The workers command is killed (SIGKILL) or interrupted (SIGINT to its process group, as a
+    terminal's Ctrl-C): its workers end within seconds, having stored or kept what they
+    simulated but the batch each was simulating."""
+    url, out, log = f"sqlite:///{folder}/o.db", folder / "out", folder / "w.log"
     proc = subprocess.Popen(_workers_command(url, out, log, budget=10**6), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=_env(), cwd=TESTS.parent,
                             start_new_session=True)
@@ -378,9 +429,14 @@ def test_workers_end_with_their_parent(how, tmp_path):
     # what they simulated is stored, or kept in their spill files (a worker's next run stores it)
     for i in range(2):
         CmaEs(storage=url, study_name=island_name("w", i), popsize=4, write_interval_s=1.0,
-              spill_file=out / f"worker-{i}.spill").run(LoggedEnv(log=str(tmp_path / "again.log")),
+              spill_file=out / f"worker-{i}.spill").run(LoggedEnv(log=str(folder / "again.log")),
                                                         4, seed=10 + i)
     rows = {tuple(e.x) for i in range(2) for e in _assert_island(url, island_name("w", i))}
     lost = [b for b in _log(log)[0] if not set(b["rows"]) <= rows]
     assert len(lost) <= 2  # at most the batch each worker was simulating when it was stopped
     assert islands(open_storage(url), "w") == ["w.w0", "w.w1"]
+
+
+@pytest.mark.parametrize("how", PARENT_ENDS)
+def test_workers_end_with_their_parent(how, tmp_path):
+    check_parent_end(tmp_path, how)
