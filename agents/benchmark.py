@@ -46,6 +46,7 @@ import numpy as np
 
 from agents import NAMES, make
 from agents._cli import ArgumentParser, run_cli
+from agents.benchmark_runs import Progress, RunStore, run_key
 from agents.problems import PROBLEMS, problem
 from lftgym._cli import run_command, writable_folder
 from lftgym.errors import ConfigError
@@ -100,43 +101,6 @@ def _median_sims(values: list[int | None]) -> str:
     return "never" if not np.isfinite(med) else f"{med:.0f}"
 
 
-def run_key(problem_name: str, label: str, seed: int, budget: int, threshold_fraction: float) -> str:
-    """The identity of one benchmark run, as stored in ``runs.jsonl`` to resume."""
-    return json.dumps([problem_name, label, seed, budget, threshold_fraction])
-
-
-class Progress:
-    """Counts the runs of a benchmark and prints each with its place, the total and an ETA.
-
-    The ETA is the mean wall time of the runs computed in this command times the runs left.
-    """
-
-    def __init__(self, total: int, log=print) -> None:
-        self.total, self.done, self.log = total, 0, log
-        self.computed, self.seconds = 0, 0.0
-
-    def skip(self, n: int) -> None:
-        """``n`` planned runs will not be run (their agent cannot run on the problem)."""
-        self.total -= n
-
-    def __call__(self, text: str, wall: float | None) -> None:
-        """One run ended (``wall``: its seconds if computed now, None if resumed)."""
-        self.done += 1
-        if wall is not None:
-            self.computed += 1
-            self.seconds += wall
-        left = self.total - self.done
-        eta = (f", ETA {_duration(self.seconds / self.computed * left)}" if self.computed and left
-               else "")
-        self.log(f"  [{self.done}/{self.total}{eta}] {text}")
-
-
-def _duration(seconds: float) -> str:
-    minutes, s = divmod(int(round(seconds)), 60)
-    hours, minutes = divmod(minutes, 60)
-    return f"{hours} h {minutes} min" if hours else f"{minutes} min {s} s" if minutes else f"{s} s"
-
-
 def agent_plan(specs: list[str], budget: int, scaled: set[str], scale: int) -> list[tuple]:
     """``(spec, name, settings, [(budget, label), ...])`` for each agent spec."""
     plan = []
@@ -176,7 +140,8 @@ def run_problem(prob, env, plan: list[tuple], seeds: list[int], threshold_fracti
         why = agent_unsupported(prob, env, agent_name, settings)
         if why is not None:
             log(f"  {name:10s} skipping {spec}: {why}")
-            progress.skip(len(budgets) * len(seeds))
+            for _, label in budgets:
+                progress.skip((name, label))
             continue
         if agent_name == "seeded" and "model" not in settings:
             settings = {**settings, "model": prob.seed_model()}
@@ -198,7 +163,7 @@ def run_problem(prob, env, plan: list[tuple], seeds: list[int], threshold_fracti
                    "curve": result.curve.tolist()}
             record(key, run)
         runs.append(run)
-        progress(f"{name:10s} {label:22s} seed {seed}: best {run['best']:.6g} ({run['n_simulations']} "
+        progress((name, label), f"{name:10s} {label:22s} seed {seed}: best {run['best']:.6g} ({run['n_simulations']} "
                  f"sims, {run['wall_s']:.1f} s)" + ("" if wall is not None else ", finished before"),
                  wall)
     best_known = exact if exact is not None else max((r["best"] for r in runs), default=None)
@@ -206,36 +171,6 @@ def run_problem(prob, env, plan: list[tuple], seeds: list[int], threshold_fracti
             "best_known": best_known,
             "threshold": None if best_known is None else threshold_fraction * best_known,
             "runs": runs}
-
-
-class RunStore:
-    """``OUT/runs.jsonl``: each finished run, one JSON line, written as soon as it ends, so a
-    command stopped by Ctrl-C (or a crash) is resumed by the same command: the runs it finished
-    are not run again."""
-
-    def __init__(self, folder: Path) -> None:
-        self.path = folder / "runs.jsonl"
-
-    def load(self) -> dict[str, dict]:
-        """The finished runs by :func:`run_key`; a last line cut short by a kill is cut off."""
-        if not self.path.exists():
-            return {}
-        text = self.path.read_text()
-        if text and not text.endswith("\n"):
-            text = text[: text.rfind("\n") + 1]
-            self.path.write_text(text)
-        finished = {}
-        for line in text.splitlines():
-            try:
-                entry = json.loads(line)
-                finished[entry["key"]] = entry["run"]
-            except (ValueError, KeyError, TypeError):
-                continue
-        return finished
-
-    def record(self, key: str, run: dict) -> None:
-        with open(self.path, "a") as fh:
-            fh.write(json.dumps({"key": key, "run": run}) + "\n")
 
 
 def _runs_by_label(block: dict) -> dict[str, list[dict]]:
@@ -426,7 +361,8 @@ def _benchmark(args: argparse.Namespace, store: RunStore) -> int:
     torch.set_num_threads(1)
     plan = agent_plan(specs, args.budget, set(args.scaled), args.scale)
     seeds = list(range(args.seeds))
-    progress = Progress(len(problems) * len(seeds) * sum(len(b) for *_, b in plan))
+    progress = Progress([(prob.name, label) for prob in problems for *_, budgets in plan
+                         for _, label in budgets for _ in seeds])
     finished = store.load()
     if finished:
         print(f"resuming: the runs already in {store.path} are not run again (delete it to run "
@@ -437,7 +373,9 @@ def _benchmark(args: argparse.Namespace, store: RunStore) -> int:
             env = prob.make()
         except (ImportError, AttributeError) as exc:
             print(f"skipping problem {prob.name}: {exc}")
-            progress.skip(len(seeds) * sum(len(b) for *_, b in plan))
+            for *_, budgets in plan:
+                for _, label in budgets:
+                    progress.skip((prob.name, label))
             continue
         print(f"problem {prob.name}")
         block = run_problem(prob, env, plan, seeds, args.threshold_fraction, progress, finished,

@@ -217,8 +217,8 @@ def test_interrupted_benchmark_resumes_its_finished_runs(tmp_path, capsys, monke
     capsys.readouterr()
     progress = benchmark.Progress.__call__
 
-    def interrupt_at_the_fourth(self, text, wall):
-        progress(self, text, wall)
+    def interrupt_at_the_fourth(self, key, text, wall):
+        progress(self, key, text, wall)
         if self.done == 4:
             raise KeyboardInterrupt
 
