@@ -44,17 +44,21 @@ _CTX.set_forkserver_preload(["numpy", "optuna", "cmaes", "agents.cmaes", "test_f
 
 class LoggedEnv(QuadraticEnv):
     """The quadratic env, ``delay`` seconds per batch, that logs each batch to the file ``log``:
-    ``{"begin": t0}`` before it simulates, ``{"t0", "t1", "x"}`` once it has (monotonic times)."""
+    ``{"begin": t0}`` before it simulates, ``{"t0", "t1", "x"}`` once it has (monotonic times).
+    With ``hold``, its fourth batch waits until the file ``hold`` exists."""
 
-    def __init__(self, *, log: str, delay: float = DELAY_S) -> None:
+    def __init__(self, *, log: str, delay: float = DELAY_S, hold: str | None = None) -> None:
         super().__init__()
-        self.log, self.delay = log, delay
+        self.log, self.delay, self.hold, self.batches = log, delay, hold, 0
 
     def _write(self, record: dict) -> None:
         with open(self.log, "a") as f:  # one write() per line: lines of processes do not mix
             f.write(json.dumps(record) + "\n")
 
     def evaluate(self, params, *, seed=None, return_info=False):
+        self.batches += 1
+        while self.hold is not None and self.batches == 4 and not os.path.exists(self.hold):
+            time.sleep(0.01)
         t0 = time.monotonic()
         self._write({"begin": t0})
         time.sleep(self.delay)
@@ -64,9 +68,9 @@ class LoggedEnv(QuadraticEnv):
         return out
 
 
-def make_logged_env(log: str, delay: float = DELAY_S) -> LoggedEnv:
+def make_logged_env(log: str, delay: float = DELAY_S, hold: str | None = None) -> LoggedEnv:
     """Factory for ``--env test_faults:make_logged_env --env-kwargs '{"log": ...}'``."""
-    return LoggedEnv(log=log, delay=delay)
+    return LoggedEnv(log=log, delay=delay, hold=hold)
 
 
 def _log(path) -> tuple[list[dict], float | None]:
@@ -96,11 +100,11 @@ def _url(kind: str, tmp_path: Path, request) -> str:
 
 def _search(url: str, study: str, log: str, spill: str, budget: int, seed: int,
             interval: float, die_at: str | None = None, tol_x: float = 1e-8,
-            delay: float = DELAY_S) -> None:
+            delay: float = DELAY_S, hold: str | None = None) -> None:
     """A forked searcher: CMA-ES on ``study`` with a spill file; ``die_at`` names the step of
     creating restart 1's study-run after which it kills itself (:func:`_die_creating_restart`)."""
     storage = open_storage(url)
-    env = LoggedEnv(log=log, delay=delay)
+    env = LoggedEnv(log=log, delay=delay, hold=hold)
     if die_at is not None:
         _die_creating_restart(storage, env, die_at)
     CmaEs(storage=storage, study_name=study, popsize=4, tol_x=tol_x, write_interval_s=interval,
@@ -266,10 +270,11 @@ def check_second_writer(url: str, folder: Path) -> None:
     it simulates anything; the first one goes on to the end of its budget; nothing is stored
     twice."""
     study, log, second = island_name("s", 0), folder / "first.log", folder / "second.log"
+    hold = folder / "go"
     open_storage(url)  # the tables, as the command does before its workers
-    # 60 batches of 50 ms: it runs for seconds, long after the second one was refused
+    # the first writer's fourth batch waits for the file `go`: it runs while the second one tries
     first = _CTX.Process(target=_search, args=(url, study, str(log), str(folder / "a.spill"),
-                                               240, 0, 0.1), kwargs={"delay": 0.05})
+                                               240, 0, 0.01), kwargs={"hold": str(hold)})
     first.start()
     try:
         _wait_for(lambda: len(_log(log)[0]) >= 3 and _stored_rows(url, study), "the first writer")
@@ -291,6 +296,7 @@ def check_second_writer(url: str, folder: Path) -> None:
         CmaEs(storage=url, study_name=study, popsize=4, write_interval_s=0.1).run(
             LoggedEnv(log=str(second)), 40, seed=5)
     assert first.is_alive() and not second.exists()
+    hold.touch()
     first.join(timeout=120)
     assert first.exitcode == 0  # the first writer went on to the end of its budget
     stored = _assert_island(url, study)
@@ -306,11 +312,12 @@ def test_a_second_writer_on_a_buffered_island_is_refused_while_the_first_goes_on
 
 
 def _workers_command(url: str, out: Path, log: Path, *, budget: int, delay: float = DELAY_S,
-                     extra=()) -> list[str]:
+                     hold: Path | None = None, extra=()) -> list[str]:
+    env = {"log": str(log), "delay": delay, **({"hold": str(hold)} if hold else {})}
     return [sys.executable, "-m", "agents.workers", "--storage", url, "--study", "w",
             "--workers", "2", "--budget", str(budget), "--popsize", "4", "--env",
-            "test_faults:make_logged_env", "--env-kwargs",
-            json.dumps({"log": str(log), "delay": delay}), "--out", str(out), *extra]
+            "test_faults:make_logged_env", "--env-kwargs", json.dumps(env), "--out", str(out),
+            *extra]
 
 
 def _env() -> dict:
@@ -367,16 +374,21 @@ def test_an_outage_past_the_retry_window_loses_no_batch(postgres, pg_url, tmp_pa
 
 
 def check_short_outage(postgres, url: str, folder: Path) -> None:
-    """The database stops for 1.5 s, within the retry window: the workers store everything."""
-    out, log = folder / "out", folder / "w.log"
-    # 100 batches of 50 ms each: the workers still run when the server is back
-    proc = subprocess.Popen(_workers_command(url, out, log, budget=400, delay=0.05,
-                                             extra=["--write-interval", "0.2"]),
+    """The database stops for 1.5 s, within the retry window, while the workers simulate and
+    write: they store everything themselves."""
+    out, log, hold = folder / "out", folder / "w.log", folder / "go"
+    # each worker's fourth batch waits for the file `go`, created once the server is down
+    proc = subprocess.Popen(_workers_command(url, out, log, budget=400, hold=hold,
+                                             extra=["--write-interval", "0.05"]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
                             cwd=TESTS.parent)
-    _both_stored(url, proc)
-    postgres.restart(down_s=1.5)
-    assert proc.poll() is None  # the outage came while they worked
+    _wait_for(lambda: len(_log(log)[0]) == 6, "both workers to simulate 3 batches", timeout=120)
+    postgres.pause()
+    try:
+        hold.touch()
+        time.sleep(1.5)
+    finally:
+        postgres.resume()
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stdout + stderr
     stored = stored_evaluations(open_storage(url), "w")
@@ -420,7 +432,14 @@ def check_parent_end(folder: Path, how: str) -> None:
         os.killpg(proc.pid, signal.SIGINT)  # the terminal sends it to the whole process group
     else:
         os.kill(proc.pid, signal.SIGKILL)
-    stdout, stderr = proc.communicate(timeout=120)
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        alive = [c for c in children if _alive(c)]
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        raise AssertionError(f"the command did not end (workers alive: {alive}): {stdout} "
+                             f"{stderr}") from None
     _wait_for(lambda: not any(_alive(c) for c in children), "the workers to end", timeout=30)
     if how == "Ctrl-C":
         assert proc.returncode == 130 and "Traceback" not in stderr, stderr
