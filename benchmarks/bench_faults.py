@@ -11,7 +11,7 @@ simulated batches without the spill file, and how old the oldest of those was at
 (against ``--interval``), and how many lost a batch with it (only the batch in flight may be).
 
 Usage: ``python benchmarks/bench_faults.py [--kills 40] [--repeats 3] [--interval 1.0]
-[--delay 0.05] [--kinds sqlite journal postgresql]``
+[--delay 0.05] [--kinds sqlite journal postgresql] [--only NAME]``
 """
 
 from __future__ import annotations
@@ -27,8 +27,11 @@ TESTS = Path(__file__).resolve().parent.parent / "tests"
 KINDS = ("sqlite", "journal", "postgresql")
 
 
-def _trial(results: dict, key: tuple, check, *args):
-    """Run one check; count it held or failed under ``key``; return its value (None if failed)."""
+def _trial(results: dict, only: str, key: tuple, check, *args):
+    """Run one check (unless ``only`` is not in its name); count it held or failed under ``key``;
+    return its value (None if failed or not run)."""
+    if only not in key[0]:
+        return None
     tried, held, failed = results.get(key, (0, 0, []))
     try:
         value = check(*args)
@@ -48,6 +51,7 @@ def main(argv=None) -> int:
     parser.add_argument("--interval", type=float, default=1.0, help="write interval of the kills (s)")
     parser.add_argument("--delay", type=float, default=0.05, help="seconds per simulated batch")
     parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
+    parser.add_argument("--only", default="", help="run only the faults whose name contains this")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(TESTS))
     import numpy as np
@@ -73,28 +77,28 @@ def main(argv=None) -> int:
         for kind in args.kinds:
             url, folder = place(kind)
             kills[kind] = [k for i in range(args.kills) if (k := _trial(
-                results, ("kill at a random time", kind), tf.check_kill, url, folder, i,
+                results, args.only, ("kill at a random time", kind), tf.check_kill, url, folder, i,
                 args.interval, rng, args.delay)) is not None]
             for step in tf.STEPS:
                 for _ in range(args.repeats):
-                    _trial(results, (f"kill creating a restart: {step}", kind),
+                    _trial(results, args.only, (f"kill creating a restart: {step}", kind),
                            tf.check_half_created, *place(kind), step)
             for _ in range(args.repeats):
-                _trial(results, ("second writer on a buffered island", kind),
+                _trial(results, args.only, ("second writer on a buffered island", kind),
                        tf.check_second_writer, *place(kind))
             if kind == "postgresql":
                 for _ in range(args.repeats):
                     url, folder = place(kind)
-                    _trial(results, ("outage past the 2 s retry window", kind), tf.check_outage,
-                           server, url, folder)
+                    _trial(results, args.only, ("outage past the 2 s retry window", kind),
+                           tf.check_outage, server, url, folder)
                     url, folder = place(kind)
-                    _trial(results, ("outage of 1.5 s, within the window", kind),
+                    _trial(results, args.only, ("outage of 1.5 s, within the window", kind),
                            tf.check_short_outage, server, url, folder)
             if kind == "sqlite":
                 for how in tf.PARENT_ENDS:
                     for _ in range(args.repeats):
-                        _trial(results, (f"workers command: {how}", kind), tf.check_parent_end,
-                               place(kind)[1], how)
+                        _trial(results, args.only, (f"workers command: {how}", kind),
+                               tf.check_parent_end, place(kind)[1], how)
     finally:
         if server is not None:
             server.stop()
@@ -104,7 +108,9 @@ def main(argv=None) -> int:
         print(f"{fault:<42} {kind:<11} {tried:>5} {held:>5} {len(failed):>6}")
         for line in failed:
             print(f"    failed: {line}")
-    print(f"kills: write interval {args.interval:g} s, batches of {args.delay:g} s (4 simulations)")
+    if any(kills.values()):
+        print(f"kills: write interval {args.interval:g} s, batches of {args.delay:g} s "
+              "(4 simulations)")
     for kind, records in kills.items():
         if not records:
             continue

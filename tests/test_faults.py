@@ -422,9 +422,11 @@ def check_parent_end(folder: Path, how: str) -> None:
     terminal's Ctrl-C): its workers end within seconds, having stored or kept what they
     simulated but the batch each was simulating."""
     url, out, log = f"sqlite:///{folder}/o.db", folder / "out", folder / "w.log"
+    # SIGINT as in a terminal, also when this process was started with it ignored (`cmd &`)
     proc = subprocess.Popen(_workers_command(url, out, log, budget=10**6), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=_env(), cwd=TESTS.parent,
-                            start_new_session=True)
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _both_stored(url, proc)
     children = _workers_of(proc.pid)
     assert len(children) == 2
