@@ -218,8 +218,10 @@ def check_kill(url: str, folder: Path, i: int, interval: float, rng, delay: floa
 
 
 def check_island_simulated(url: str, folder: Path, study: str) -> None:
-    """The island is consistent and holds only simulations that the logs in ``folder`` have."""
-    simulated = {r for log in folder.glob("*.log") for b in _log(log)[0] for r in b["rows"]}
+    """The island is consistent and holds only simulations that the kills' and reruns' logs in
+    ``folder`` have."""
+    logs = [*folder.glob("kill*.log"), *folder.glob("rerun*.log")]
+    simulated = {r for log in logs for b in _log(log)[0] for r in b["rows"]}
     assert {tuple(e.x) for e in _assert_island(url, study)} <= simulated
 
 
