@@ -338,8 +338,8 @@ def _both_stored(url: str, proc) -> None:
 
 def check_outage(postgres, url: str, folder: Path) -> None:
     """The database stops for longer than the workers' retry window: each worker ends with one
-    line naming the database and its spill file, the parent prints its summary, and the same
-    command run again stores every simulated batch, none twice."""
+    line naming the database and its spill file, the parent prints its summary, and each
+    worker's next run stores every simulated batch, none twice."""
     out, log = folder / "out", folder / "w.log"
     command = _workers_command(url, out, log, budget=10**6,
                                extra=["--retry-window", "2", "--write-interval", "0.2"])
@@ -359,11 +359,12 @@ def check_outage(postgres, url: str, folder: Path) -> None:
         assert f"are kept in {out / f'worker-{i}.spill'}" in line, line
     # the parent's summary, although it cannot read the study
     assert lines[-1].startswith("study w: cannot be read now") and "kept in" in lines[-1], stdout
-    # the same command again stores what the workers kept, then goes on
-    again = subprocess.run(_workers_command(url, out, folder / "again.log", budget=8),
-                           capture_output=True, text=True, env=_env(), cwd=TESTS.parent,
-                           timeout=300, check=False)
-    assert again.returncode == 0, again.stdout + again.stderr
+    # a worker's next run (that of the same command: tests/test_workers.py) stores what it kept
+    for i in range(2):
+        again = CmaEs(storage=url, study_name=island_name("w", i), popsize=4,
+                      write_interval_s=0.2, spill_file=out / f"worker-{i}.spill").run(
+            LoggedEnv(log=str(folder / "again.log")), 8, seed=10 + i)
+        assert again.extras["spilled_simulations"] > 0
     stored = [e for i in range(2) for e in _assert_island(url, island_name("w", i))]
     rows = [tuple(e.x) for e in stored]
     simulated = [r for path in (log, folder / "again.log") for b in _log(path)[0] for r in b["rows"]]
