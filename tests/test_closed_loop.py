@@ -15,7 +15,7 @@ from lftgym.systems.uas.controller import default_controller, design_controller
 from lftgym.systems.uas.envelope import ENVELOPE_NAMES, default_envelope, flight_variables
 from lftgym.systems.uas.eom import eom, eom_derivative
 from lftgym.systems.uas.flight import FPA_POINTS_DEG, HEADING_POINTS_DEG
-from lftgym.systems.uas.reference import control_point_values
+from lftgym.systems.uas.reference import control_point_values, relative_state
 from lftgym.systems.uas.wind import DRYDEN_INTENSITIES
 
 
@@ -164,7 +164,9 @@ def test_demo_flight_first_24_s_stays_in_default_envelope(loop):
     _, seg = loop.advance(loop.initial_state(1), steps=steps, fpa=fpa, heading=heading,
                           steady_wind=np.zeros((1, 3)), **noise(rng, 1, steps))
     env = default_envelope()
-    values = env.select(flight_variables(loop, seg.x_bar, seg.u_bar), ENVELOPE_NAMES)
+    # H bounds the heading relative to the path (lftgym.systems.uas.envelope)
+    values = env.select(flight_variables(loop, relative_state(seg.x_bar, seg.tracking_error), seg.u_bar),
+                        ENVELOPE_NAMES)
     assert env.contains(values).all()
     assert seg.x_bar[0, -1, 8] == pytest.approx(np.pi / 2, abs=np.radians(8))
     assert np.linalg.norm(seg.tracking_error[0, :, 9:12], axis=1).max() < 6.0

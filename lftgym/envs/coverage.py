@@ -59,15 +59,20 @@ class Coverage(FalsificationEnv):
     The nonlinear UAS closed loop (``ClosedLoop()``) flies from a searched non-zero initial
     deviation ``x_bar(0)``, with a searched steady wind and searched flight-path-angle and heading
     histories; turbulence and sensor noise come from the environment's generator (common random
-    numbers, fixed by ``noise_seed``). The objective is the paper's spread
+    numbers, fixed by ``noise_seed``). The state of a sample is the one relative to the path
+    (:func:`lftgym.systems.uas.reference.relative_state`: the heading relative to the reference
+    heading, the position in the path frame), which is what H bounds and the models are scheduled
+    on. The objective is the paper's spread
     ``V = sum_{samples j in H} sum_i (x_bar_ij / w_i)^2``: the squared deviations from trim of the
-    envelope's state variables, each normalised by its envelope width ``w_i = upper_i - lower_i``
-    (so that states in rad, rad/s and m/s weigh alike; the paper's ``V_i`` is the unnormalised
-    sum), summed over the samples that lie inside the envelope H (all its state and input
-    bounds); samples outside H are removed, as in Section VI-2. The final ``info["samples"]``
-    holds the in-envelope samples ``x_bar`` (n, 12) and ``u_bar`` (n, 6) for a coverage database,
-    with ``step`` (n,): each sample's index in the simulation (so that increments are taken only
-    between samples consecutive in time, not across a stretch outside H).
+    envelope's state variables (relative to the path), each normalised by its envelope width
+    ``w_i = upper_i - lower_i`` (so that states in rad, rad/s and m/s weigh alike; the paper's
+    ``V_i`` is the unnormalised sum), summed over the samples that lie inside the envelope H (all
+    its state and input bounds); samples outside H are removed, as in Section VI-2. The final
+    ``info["samples"]`` holds the in-envelope samples ``x_bar`` (n, 12; relative to the path) and
+    ``u_bar`` (n, 6) for a coverage database, with ``psi_ref`` (n,): the reference heading (the
+    absolute heading is ``psi_ref`` plus ``x_bar``'s), and ``step`` (n,): each sample's index in the
+    simulation (so that increments are taken only between samples consecutive in time, not across
+    a stretch outside H).
 
     ## Action Space
 
@@ -75,13 +80,13 @@ class Coverage(FalsificationEnv):
     deviation; run constants set by the first action), ``wind_n, wind_e, wind_d`` (steady NED
     wind, m/s; run constants), ``fpa`` (rad, from the trim value) and either ``turn_rate``
     (rad/s, the default: the reference heading is its integral from the trim heading 0, so a run
-    can turn through the whole heading range of H at a bounded rate) or ``heading`` (rad, the
-    heading itself), per segment. The entries of run constants in later actions have no effect.
+    turns as far as it likes at a bounded rate; H bounds the heading relative to the path, not the
+    heading) or ``heading`` (rad, the heading itself), per segment. The entries of run constants in later actions have no effect.
 
     ## Observation Space
 
-    ``Box(float32)``: the envelope's state variables mapped onto [-1, 1] (clipped to
-    [-10, 10]), the time fraction, ``log1p(V)`` and the fraction of samples so far inside H.
+    ``Box(float32)``: the envelope's state variables (the heading relative to the reference's last
+    heading) mapped onto [-1, 1] (clipped to [-10, 10]), the time fraction, ``log1p(V)`` and the fraction of samples so far inside H.
 
     ## Rewards
 
@@ -188,6 +193,7 @@ class Coverage(FalsificationEnv):
         return np.zeros(values.shape[:2]) if col is None else values[:, :, col]
 
     def _advance(self, state, values, segment, noise):
+        from lftgym.systems.uas.reference import relative_state
         batch, steps = values.shape[:2]
         if segment == 0:
             x0 = np.zeros((batch, 12))
@@ -206,13 +212,14 @@ class Coverage(FalsificationEnv):
         start = segment * self.segment_steps
         state, seg = uas_advance(self.loop, state, start, steps, fpa=self._signal(values, "fpa"),
                                  heading=heading, steady_wind=wind, noise=noise)
-        z = uas_absolute(self.loop, seg.x_bar, seg.u_bar, self._cols)
+        x_rel = relative_state(seg.x_bar, seg.tracking_error)
+        z = uas_absolute(self.loop, x_rel, seg.u_bar, self._cols)
         inside = np.all((z >= self.envelope.lower) & (z <= self.envelope.upper), axis=2)
-        spread = np.sum(seg.x_bar[:, :, self._x_cols] ** 2 * self._weights, axis=2)
+        spread = np.sum(x_rel[:, :, self._x_cols] ** 2 * self._weights, axis=2)
         sums = {"spread": np.sum(np.where(inside, spread, 0.0), axis=1),
                 "inside": inside.sum(axis=1).astype(float), "samples": np.full(batch, float(steps))}
         result = SegmentResult(sums, seg.diverged, ~inside.all(axis=1),
-                               samples={"x_bar": seg.x_bar, "u_bar": seg.u_bar,
+                               samples={"x_bar": x_rel, "u_bar": seg.u_bar, "psi_ref": seg.reference.heading,
                                         "step": np.broadcast_to(start + np.arange(steps), (batch, steps))},
                                keep=inside)
         return state, result
@@ -224,7 +231,9 @@ class Coverage(FalsificationEnv):
 
     def _observe_state(self, state):
         trim, center, half = self._obs_trim, self._obs_center, self._obs_half
-        return (state.x_bar[:, self._x_cols] + trim - center) / half
+        x = state.x_bar.copy()
+        x[:, 8] = np.angle(np.exp(1j * (x[:, 8] - state.reference.heading)))   # relative to the path
+        return (x[:, self._x_cols] + trim - center) / half
 
     def _norm_features(self, sums, batch):
         if not sums:

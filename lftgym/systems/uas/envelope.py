@@ -1,7 +1,7 @@
 """The default envelope H of the UAS case study, and the flights it was derived from.
 
-:func:`default_envelope` bounds the absolute EOM states ``p, q, r, u, v, w, phi, theta, psi``
-(the positions do not enter ``f``) and the EOM inputs ``Fx, Fy, Fz, Mx, My, Mz``. It is as wide
+:func:`default_envelope` bounds the EOM states ``p, q, r, u, v, w, phi, theta`` (absolute
+values), ``psi`` (relative to the path, below; the positions do not enter ``f``) and the EOM inputs ``Fx, Fy, Fz, Mx, My, Mz``. It is as wide
 as the closed loop reaches in the default scenarios, plus a margin: :func:`derive_envelope` flies
 the batch :func:`default_scenarios` (72 flights of 60 s: light and moderate turbulence; flight-path
 angle ramped from 0 to -10, 0 or +10 deg over 0-12 s, held to 36 s and ramped back to 0 by 48 s;
@@ -10,23 +10,30 @@ horizontal steady wind of up to :data:`MAX_STEADY_WIND` m/s in a random directio
 range ``[min, max]`` of every variable over all samples, widens it by :data:`MARGIN` of its
 width on both sides and rounds outward to two significant digits.
 
-The hard-coded bounds below are the output of ``python -m lftgym.systems.uas.envelope``
-(default controller, ``dt = 0.02``, seed 0, 72 flights, none diverged); that command re-derives
-and prints them. Ranges seen -> bounds (rates rad/s, velocities m/s, angles rad, N, N m)::
+The heading is bounded relative to the path, ``wrap(psi - psi_ref)`` (the state of
+:func:`lftgym.systems.uas.reference.relative_state`, whose docstring derives why the EOM need no
+more): the flights turn through 90 deg, which no model scheduled on the absolute heading should
+have to cover.
 
-    p      [-1.042,  1.143]  -> [-1.3,  1.4]     Fx  [ -31.5,  58.6]   -> [ -41,   68]
-    q      [-0.647,  0.547]  -> [-0.77, 0.67]    Fy  [ -26.5,  24.6]   -> [ -32,   30]
-    r      [-0.327,  0.319]  -> [-0.4,  0.39]    Fz  [-226.2,  -1.01]  -> [-250,   22]
-    u      [21.95,  27.20]   -> [21,    28]      Mx  [ -10.8,  10.1]   -> [ -13,   13]
-    v      [-8.79,   9.45]   -> [-11,   12]      My  [  -8.64,  8.03]  -> [ -11,  9.7]
-    w      [-3.78,   7.34]   -> [-4.9,  8.5]     Mz  [  -5.30,  5.48]  -> [-6.4,  6.6]
-    phi    [-0.560,  0.579]  -> [-0.68, 0.7]
-    theta  [-0.322,  0.469]  -> [-0.41, 0.55]
-    psi    [-1.909,  1.794]  -> [-2.3,  2.2]
+The hard-coded bounds below are the output of ``python -m lftgym.systems.uas.envelope``
+(default controller: the Riccati H-infinity design of :mod:`lftgym.control.riccati`;
+``dt = 0.02``, seed 0, 72 flights, none diverged); that command re-derives and prints them.
+Ranges seen -> bounds (rates rad/s, velocities m/s, angles rad, N, N m)::
+
+    p      [-0.981,  1.045]  -> [-1.2,  1.3]     Fx  [ -31.6,  54.1]   -> [ -41,   63]
+    q      [-0.637,  0.554]  -> [-0.76, 0.68]    Fy  [ -25.9,  24.5]   -> [ -31,   30]
+    r      [-0.323,  0.299]  -> [-0.39, 0.37]    Fz  [-224.4,  -4.21]  -> [-250,   18]
+    u      [20.61,  26.68]   -> [20,    28]      Mx  [ -12.8,  12.1]   -> [ -16,   15]
+    v      [-8.02,   8.98]   -> [-9.8,  11]      My  [  -7.88,  7.43]  -> [-9.5,  9.0]
+    w      [-3.87,   7.43]   -> [-5.1,  8.6]     Mz  [  -5.25,  5.47]  -> [-6.4,  6.6]
+    phi    [-0.530,  0.530]  -> [-0.64, 0.64]
+    theta  [-0.313,  0.437]  -> [-0.39, 0.52]
+    psi    [-0.330,  0.288]  -> [-0.4,  0.36]    (relative to the path)
 
 The widest ranges come from moderate turbulence (gusts of 4-5 m/s change the angle of attack by
-about 10 deg, hence Fz from nearly 0 to twice the weight) and from steady wind (crab angles of
-up to ~10 deg beyond the 90 deg heading, along-track speed corrections in u).
+about 10 deg, hence Fz from nearly 0 to twice the weight) and from steady wind (crab angles, the
+heading relative to the path, of up to asin(3 / 25) = 6.9 deg in a 3 m/s cross wind, on top of the lag behind the
+heading ramps; along-track speed corrections in u).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ import numpy as np
 from lftgym.envelope import Envelope
 from lftgym.systems.uas.closed_loop import ClosedLoop
 from lftgym.systems.uas.eom import INPUT_NAMES, STATE_NAMES
+from lftgym.systems.uas.reference import relative_state
 
 #: Variables of the default envelope: the EOM states without the positions, and the EOM inputs.
 ENVELOPE_NAMES = STATE_NAMES[:9] + INPUT_NAMES
@@ -49,11 +57,11 @@ MARGIN = 0.1
 
 #: Output of ``python -m lftgym.systems.uas.envelope`` (see the module docstring).
 _DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
-    "p": (-1.3, 1.4), "q": (-0.77, 0.67), "r": (-0.4, 0.39),
-    "u": (21.0, 28.0), "v": (-11.0, 12.0), "w": (-4.9, 8.5),
-    "phi": (-0.68, 0.7), "theta": (-0.41, 0.55), "psi": (-2.3, 2.2),
-    "Fx": (-41.0, 68.0), "Fy": (-32.0, 30.0), "Fz": (-250.0, 22.0),
-    "Mx": (-13.0, 13.0), "My": (-11.0, 9.7), "Mz": (-6.4, 6.6),
+    "p": (-1.2, 1.3), "q": (-0.76, 0.68), "r": (-0.39, 0.37),
+    "u": (20.0, 28.0), "v": (-9.8, 11.0), "w": (-5.1, 8.6),
+    "phi": (-0.64, 0.64), "theta": (-0.39, 0.52), "psi": (-0.4, 0.36),
+    "Fx": (-41.0, 63.0), "Fy": (-31.0, 30.0), "Fz": (-250.0, 18.0),
+    "Mx": (-16.0, 15.0), "My": (-9.5, 9.0), "Mz": (-6.4, 6.6),
 }
 
 
@@ -91,7 +99,11 @@ def default_scenarios(*, seeds_per_case: int = 4, seed: int = 0) -> list[dict]:
 
 
 def flight_variables(loop: ClosedLoop, x_bar: np.ndarray, u_bar: np.ndarray) -> np.ndarray:
-    """Absolute values of :data:`ENVELOPE_NAMES` from deviation histories, shape (..., 15)."""
+    """Absolute values of :data:`ENVELOPE_NAMES` from deviation histories, shape (..., 15).
+
+    ``x_bar`` is the state relative to the path (:func:`~lftgym.systems.uas.reference.relative_state`)
+    where H is to be checked; on a straight reference at heading 0 that is the deviation itself.
+    """
     return np.concatenate([x_bar[..., :9] + loop.trim.x[:9], u_bar + loop.trim.u], axis=-1)
 
 
@@ -114,7 +126,7 @@ def derive_envelope(*, seeds_per_case: int = 4, seed: int = 0, margin: float = M
     for scenario in default_scenarios(seeds_per_case=seeds_per_case, seed=seed):
         loop = ClosedLoop(turbulence=scenario["turbulence"])
         flight = loop.simulate(**scenario["kwargs"])
-        values = flight_variables(loop, flight.x_bar, flight.u_bar)
+        values = flight_variables(loop, relative_state(flight.x_bar, flight.tracking_error), flight.u_bar)
         lows.append(values.min(axis=(0, 1)))
         highs.append(values.max(axis=(0, 1)))
         n_flights += values.shape[0]

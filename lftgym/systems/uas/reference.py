@@ -17,6 +17,28 @@ turned into
 Everything is causal: :func:`advance` takes the samples of one segment and a
 :class:`ReferenceState` and returns the state after it, so a reference can be extended segment
 by segment by a falsification environment.
+
+The state relative to the path (:func:`relative_state`) is what the models are scheduled on:
+the heading relative to the reference heading and the position in the path frame, the other
+states as they are. Why that is the state of the EOM a model needs: with ``R(phi, theta, psi)``
+the body-to-NED rotation and ``R_z(a)`` the rotation by ``a`` about the vertical,
+``R(phi, theta, psi) = R_z(psi) R_y(theta) R_x(phi)``, so
+
+    ``R_z(psi_ref)' R(phi, theta, psi) = R_z(psi - psi_ref) R_y(theta) R_x(phi) = R(phi, theta, psi - psi_ref)``.
+
+Gravity in body axes, ``R(phi, theta, psi)' [0, 0, g]``, depends on ``phi, theta`` only; the
+Euler kinematics ``(phi', theta', psi')`` do not contain ``psi``; the forces and moments depend
+on the air-relative velocity in body axes, where the NED wind enters as ``R(phi, theta, psi)' w``
+(the same as ``R(phi, theta, psi - psi_ref)' R_z(psi_ref)' w``). So every equation but the position
+kinematics ``p' = R(phi, theta, psi) v`` is invariant to a rotation of the whole flight about the
+vertical, and those read, in the path frame, ``R_z(psi_ref)' p' = R(phi, theta, psi - psi_ref) v``:
+the EOM with ``psi - psi_ref`` in place of ``psi``. The frame of a reference that turns rotates at
+``psi_ref'``, which adds ``-psi_ref' e_z x p_rel`` to the derivative of the path-frame position
+``p_rel = R_z(psi_ref)' (p - p_ref)`` (and the reference's own motion): terms that the
+time-invariant model of the EOM does not have, and which its falsified modelling error ``Delta_E``
+has to cover. The controller already tracks in the path frame, so a flight and the same flight
+rotated about the vertical (reference heading, steady wind and initial state turned by the same
+angle) have the same relative states, inputs and tracking errors, to rounding.
 """
 
 from __future__ import annotations
@@ -194,3 +216,26 @@ def advance(trim: Trim, state: ReferenceState, fpa, heading, dt: float
                                started=np.ones(batch, dtype=bool))
     return new_state, ReferenceSegment(fpa=fpa, heading=heading, heading_rate=rate, radius=radius,
                                        position=position, state=states)
+
+
+def relative_state(x_bar, tracking_error) -> np.ndarray:
+    """The EOM state deviation relative to the path (module docstring), shape (..., 12).
+
+    ``x_bar`` with its heading and position entries replaced by those of the noise-free tracking
+    error ``T_ref (x - x_ref)`` of the closed loop: ``psi - psi_ref`` wrapped to ``[-pi, pi)``, and
+    the position relative to the reference in the path frame, ``R_z(psi_ref)' (p - p_ref)``. On a
+    straight reference at heading 0 and the trim flight-path angle (the error envs' scenario) it
+    is ``x_bar`` itself, since that reference moves with the trim.
+
+    Parameters
+    ----------
+    x_bar : array (..., 12)
+        State deviation from the moving trim (:attr:`lftgym.systems.uas.closed_loop.Segment.x_bar`).
+    tracking_error : array (..., 12)
+        ``Segment.tracking_error`` of the same samples.
+    """
+    x_bar, tracking_error = np.asarray(x_bar, float), np.asarray(tracking_error, float)
+    if x_bar.shape != tracking_error.shape or x_bar.shape[-1:] != (12,):
+        raise ShapeError(f"x_bar and tracking_error must have one shape (..., 12), got {x_bar.shape} "
+                         f"and {tracking_error.shape}")
+    return np.concatenate([x_bar[..., :8], tracking_error[..., 8:]], axis=-1)
