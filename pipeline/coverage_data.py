@@ -25,7 +25,8 @@ of each run (consecutive samples of a flight, one sample time apart, are strongl
 
 From the selected runs come the SLTV descriptions the IQC analysis is given (:func:`sltv_bounds`):
 ranges over every stored sample and the operating point, rates over samples that are
-consecutive in the simulation only (:func:`ranges_and_increments`, also the CFNN's bounds of mu).
+consecutive in the simulation only (:func:`ranges_and_increments`, also the CFNN's bounds of mu);
+:func:`scale_bounds` shrinks that box about its centre (the study's gamma against the box).
 """
 
 from __future__ import annotations
@@ -62,6 +63,12 @@ class CoverageData:
         Simulations spent (search plus replay).
     method : str
         How the runs were produced.
+    extras : dict
+        What the production reports beside (e.g. the search's best spread).
+    psi_ref : list of arrays (n_i,) or None
+        The reference heading of each sample (UAS): ``runs`` hold the state relative to the path
+        (:func:`lftgym.systems.uas.reference.relative_state`), so a sample's absolute heading is
+        its ``psi`` plus ``psi_ref``. None where the runs have no path (the small systems).
     """
 
     runs: list[np.ndarray]
@@ -73,13 +80,15 @@ class CoverageData:
     n_simulations: int
     method: str
     extras: dict = field(default_factory=dict)
+    psi_ref: list[np.ndarray] | None = None
 
     def subset(self, indices: Sequence[int]) -> CoverageData:
         """The database of the runs ``indices`` only (e.g. the selected ones), in that order."""
         pick = list(indices)
         return CoverageData([self.runs[i] for i in pick], [self.steps[i] for i in pick],
                             [self.unit[i] for i in pick], self.spreads[pick] if pick else self.spreads[:0],
-                            self.uniform_spread, self.curve, self.n_simulations, self.method, dict(self.extras))
+                            self.uniform_spread, self.curve, self.n_simulations, self.method, dict(self.extras),
+                            None if self.psi_ref is None else [self.psi_ref[i] for i in pick])
 
 
 def uniform_spread(lower: np.ndarray, upper: np.ndarray, horizon: int) -> float:
@@ -315,6 +324,29 @@ def sltv_bounds(runs, of_z, names, margin: float) -> dict:
     pad = margin * (hi - lo)
     return {n: {"range": [float(lo[i] - pad[i]), float(hi[i] + pad[i])], "rate": float(rate[i]),
                 "margin": float(margin)} for i, n in enumerate(names)}
+
+
+def scale_bounds(bounds: dict, scale: float) -> dict:
+    """SLTV descriptions with each range scaled by ``scale`` about its centre, the rates kept.
+
+    ``[c - scale h, c + scale h]`` for a range ``[c - h, c + h]`` (``scale`` 1: the data's box).
+    A smaller box certifies a smaller set: the error envs end a run whose model scheduling leaves
+    the box they are given, so fewer runs are admissible.
+
+    Parameters
+    ----------
+    bounds : dict
+        Per block ``{"range": [lower, upper], "rate": r, ...}`` (:func:`sltv_bounds`).
+    scale : float
+        In ``(0, 1]``.
+    """
+    if not 0.0 < scale <= 1.0:
+        raise ConfigError(f"a box scale must lie in (0, 1], got {scale}")
+    out = {}
+    for name, b in bounds.items():
+        centre, half = 0.5 * (b["range"][0] + b["range"][1]), 0.5 * (b["range"][1] - b["range"][0])
+        out[name] = {**b, "range": [centre - scale * half, centre + scale * half]}
+    return out
 
 
 def coverage_summary(cov: CoverageData, sel: RunSelection, names: Sequence[str], variables: Sequence[str], *,

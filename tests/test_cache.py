@@ -194,7 +194,7 @@ def stored(tmp_path_factory):
 
 def fake_result(gamma: float):
     """A stand-in for :meth:`Study._iqc` (run in the analysis' child process) giving ``gamma``."""
-    def fake_iqc(self, case, model, beta):
+    def fake_iqc(self, case, model, bounds, beta):
         return {"gamma": gamma, "verified": True, "status": "optimal", "message": "", "lmi_dim": 3,
                 "seconds": 0.0, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
     return fake_iqc
@@ -218,13 +218,14 @@ def test_retrained_cfnn_invalidates_the_stages_it_feeds(stored, tmp_path, monkey
     st = again["stages"]
     assert st["cfnn-m1"]["key"] == old["key"] and st["cfnn-m1"]["ref"] != old["ref"]
     assert again["cfnn"][0]["train_loss"] != results["cfnn"][0]["train_loss"]     # another model
-    below = ["error-m1", "iqc-m1-nominal", "iqc-m1-error"]
+    below = ["error-m1", "iqc-m1-nominal", "iqc-m1-eom", "iqc-m1-iqc", "frozen-m1", "iqc-m1-nominal-box0.5",
+             "frozen-m1-box0.5"]
     assert not any(st[name]["from_cache"] for name in below)
     assert all(st[name]["key"] != results["stages"][name]["key"] for name in below)
     assert again["iqc"]["1-nominal"]["gamma"] == 7.0 != results["iqc"]["1-nominal"]["gamma"]
     others = [name for name in st if name not in below and name != "cfnn-m1"]
     assert others and all(st[name]["from_cache"] for name in others)   # m = 0 and m = l read nothing new
-    assert again["iqc"]["2-error"] == results["iqc"]["2-error"]
+    assert again["iqc"]["2-iqc"] == results["iqc"]["2-iqc"]
 
 
 def test_training_that_reached_its_time_limit_is_marked(stored, tmp_path, monkeypatch):
@@ -253,7 +254,7 @@ def test_copied_artefact_is_rejected_in_the_study(stored, tmp_path, caplog):
     bound = [r["error_gain"][m]["iqc"]["agent_bound"] for r, m in ((again, 1), (results, 1), (results, 0))]
     assert bound[0] == bound[1] != bound[2]                   # m = 1's own bound, not the copied m = 0 one
     assert again["stages"]["error-m1"]["ref"] == st["error-m1"]["ref"]
-    assert again["stages"]["iqc-m1-error"]["from_cache"]      # the same result again: nothing below moves
+    assert again["stages"]["iqc-m1-iqc"]["from_cache"]        # the same result again: nothing below moves
 
 
 def test_timed_out_analysis_is_retried_on_the_next_run(stored, tmp_path, monkeypatch):
@@ -261,7 +262,7 @@ def test_timed_out_analysis_is_retried_on_the_next_run(stored, tmp_path, monkeyp
     copy = tmp_path / "timeouts"
     shutil.copytree(out, copy)
 
-    def stuck_iqc(self, case, model, beta):      # never returns within the limit
+    def stuck_iqc(self, case, model, bounds, beta):      # never returns within the limit
         time.sleep(600)
 
     monkeypatch.setattr(Study, "_iqc", stuck_iqc)

@@ -53,13 +53,14 @@ def test_reduced_lft_matches_reduced_lpv(case):
 
 
 def test_quick_uas_cfnn_is_never_worse_than_pca_at_any_m():
-    # the data of python -m pipeline.cfnn --quick (8 closed-loop flights of 30 s, 5 epochs): the
+    # the flights of python -m pipeline.cfnn --quick (8 closed-loop flights of 30 s), 20 epochs: the
     # CFNN starts at the PCA reduction and keeps its best validation epoch, so at every m its
     # validation loss is at most PCA's (to rounding: the projection is computed in other products)
     case = uas_case(n_flights=8, duration=30.0, seed=0)
-    rows = run_study(case, max_epochs=5, patience=8, seed=0, realize=False)
+    rows = run_study(case, max_epochs=20, patience=8, seed=0, realize=False)
     assert [r.m for r in rows] == [5, 4, 3, 2, 1]
     for r in rows:
         assert r.val_loss <= r.pca_val_loss * (1 + 1e-9), (r.m, r.val_loss, r.pca_val_loss)
-    # and the training improves on it somewhere (here by 46 % at m = 4)
+    # and the training improves on it somewhere (on the state relative to the path: by 32 % at m = 4,
+    # the others kept at PCA's; the quick study's 5 epochs leave every m at PCA's loss)
     assert min(r.val_loss / r.pca_val_loss for r in rows) < 0.9

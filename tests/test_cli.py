@@ -143,7 +143,7 @@ def test_quick_study_runs_on_every_small_system(system, tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["configuration"]["name"] == "quick" and report["configuration"]["changed"] == []
     assert report["choice"]["chosen"] == [0, 1]
-    assert {"0-nominal", "0-error", "1-nominal", "1-error"} <= set(report["iqc"])
+    assert {f"{m}-{label}" for m in (0, 1) for label in ("nominal", "eom", "iqc")} == set(report["iqc"])
 
 
 def test_quick_configuration_of_the_uas_passes_the_checks():

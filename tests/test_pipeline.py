@@ -26,7 +26,7 @@ TINY = {"pnlss": {"samples": 200},
         "coverage": {"budget": 12, "database": 12, "n_segments": 2, "segment_steps": 20},
         "cfnn": {"ms": [1], "epochs": 1, "patience": 1, "batch_size": 32},
         "error_gain": {"budget": 16, "sandwich_budget": 16, "horizon_s": 2.0, "segment_s": 1.0},
-        "iqc": {"ms": None, "method": "frequency", "timeout_s": 60.0}}
+        "iqc": {"ms": None, "method": "frequency", "timeout_s": 60.0, "box_scales": [0.5, 1.0]}}
 
 
 def two_masses() -> SmallSystem:
@@ -65,7 +65,7 @@ def test_report_structure_and_numbers(quick_run):
     found = report["findings"]
     assert set(found) == {"i_training_loss_grows_as_m_shrinks", "ii_error_bound_shrinks_as_m_grows",
                           "iii_falsification_beats_monte_carlo", "iv_gamma_with_error_at_least_without",
-                          "v_sandwich_falsified_gain_below_gamma"}
+                          "v_sandwich_falsified_gain_below_gamma", "vi_recommended_lft"}
     assert all(item["holds"] in (True, False, None) for item in found.values())
     # (iii) is what the table's numbers say, m by m.
     per_m = found["iii_falsification_beats_monte_carlo"]["per_m"]
@@ -82,6 +82,31 @@ def test_report_structure_and_numbers(quick_run):
     assert "stage pnlss: done" in (out / "study.log").read_text()
 
 
+def test_every_gamma_has_its_setting_and_lower_bound_and_the_box_curve(quick_run):
+    """Table III's entries: without Delta_E and with each pair's bound, each beside the frozen bound of its
+    m (one per m: Delta_E at 0 is admissible for all three), every verified gamma above it."""
+    config, out, results = quick_run
+    report = json.loads((out / "report.json").read_text())
+    for m in results["choice"]["chosen"]:
+        entries = {label: results["iqc"][f"{m}-{label}"] for label in ("nominal", "eom", "iqc")}
+        assert [e["delta_e"] for e in entries.values()] == [None, "eom", "iqc"]
+        beta = {p: max(results["error_gain"][m][p]["agent_bound"], results["error_gain"][m][p]["mc_bound"])
+                for p in ("eom", "iqc")}
+        assert entries["eom"]["beta"] == beta["eom"] and entries["iqc"]["beta"] == beta["iqc"]
+        lower = {e["lower_bound"] for e in entries.values()}
+        assert len(lower) == 1 and results["stages"][f"frozen-m{m}"]["seconds"] > 0
+        for e in entries.values():
+            assert e["lower_bound"] > 0 and e["lower_bound_status"] == "computed"
+            if e["verified"]:     # no certificate can lie below a frozen gain (to the analysis' accuracy)
+                assert e["gamma"] >= e["lower_bound"] * (1 - 1e-6) and e["ratio"] == e["gamma"] / e["lower_bound"]
+        assert report["iqc"][f"{m}-iqc"]["lower_bound_point"].keys() == set(results["models"][m]["block_sizes"])
+        curve = results["box_curve"][m]
+        assert [e["box_scale"] for e in curve] == [0.5, 1.0]
+        assert curve[1]["gamma"] == entries["nominal"]["gamma"]               # scale 1: Table III's analysis
+        assert results["stages"][f"iqc-m{m}-nominal-box0.5"]["seconds"] > 0
+    assert (out / "box_curve.png").stat().st_size > 0
+
+
 def test_linear_gamma_is_the_hinf_norm(quick_run):
     """m = 0 without Delta_E: the IQC gamma of an LTI system is its H-infinity norm (computed apart)."""
     _, _, results = quick_run
@@ -91,6 +116,8 @@ def test_linear_gamma_is_the_hinf_norm(quick_run):
     entry = results["iqc"]["0-nominal"]
     assert entry["verified"]
     assert norm * (1 - 1e-6) <= entry["gamma"] <= norm * 1.002
+    # its frozen lower bound: the one frozen system there is, the same norm (4000-point sweep and refinement)
+    assert entry["lower_bound"] == pytest.approx(norm, rel=1e-6)
 
 
 def test_second_run_is_served_from_the_cache(quick_run, tmp_path):
@@ -100,7 +127,7 @@ def test_second_run_is_served_from_the_cache(quick_run, tmp_path):
     again = Study(config, copy, small=two_masses()).run()
     assert all(s["from_cache"] for s in again["stages"].values())
     assert again["stages"].keys() == results["stages"].keys()
-    assert again["iqc"]["2-error"]["gamma"] == results["iqc"]["2-error"]["gamma"]
+    assert again["iqc"]["2-iqc"]["gamma"] == results["iqc"]["2-iqc"]["gamma"]
 
 
 def test_corrupt_stage_is_recomputed(quick_run, tmp_path, caplog):
@@ -153,7 +180,7 @@ def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path, monkeypatch
     copy = tmp_path / "failing"
     shutil.copytree(out, copy)
 
-    def failing_iqc(self, case, model, beta):      # runs in the analysis' child process
+    def failing_iqc(self, case, model, bounds, beta):      # runs in the analysis' child process
         raise SolverError("the solver broke down (injected)")
 
     monkeypatch.setattr(Study, "_iqc", failing_iqc)
@@ -174,7 +201,7 @@ def test_infeasible_analysis_without_error_block_implies_infeasible_with_it(quic
     copy = tmp_path / "implied"
     shutil.copytree(out, copy)
 
-    def fake_iqc(self, case, model, beta):      # runs in the analysis' child process
+    def fake_iqc(self, case, model, bounds, beta):      # runs in the analysis' child process
         return {"gamma": None, "verified": False, "status": "infeasible", "message": "", "lmi_dim": 3,
                 "seconds": 0.1, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
 
@@ -196,7 +223,7 @@ def test_analysis_past_its_time_limit_is_stopped_and_recorded(quick_run, tmp_pat
     copy = tmp_path / "slow"
     shutil.copytree(out, copy)
 
-    def stuck_iqc(self, case, model, beta):      # never returns within the limit
+    def stuck_iqc(self, case, model, bounds, beta):      # never returns within the limit
         time.sleep(600)
 
     monkeypatch.setattr(Study, "_iqc", stuck_iqc)

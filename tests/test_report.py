@@ -1,7 +1,8 @@
 """The report for a reader (pipeline.study.report) on results of the study's shape, made up here.
 
 The fixture has the shape of ``Study.run``'s results: two error pairs per m (``eom``, ``iqc``)
-with counts of invalid runs, the sandwich, IQC entries verified, not analysed and timed out.
+with counts of invalid runs, the sandwich, IQC entries without Delta_E and with each pair's bound
+(verified, not analysed and timed out), each with its frozen lower bound.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ import pytest
 
 from pipeline.study.config import load_config
 from pipeline.study.findings import findings
-from pipeline.study.plots import plot_coverage, plot_falsification, plot_gamma
+from pipeline.study.plots import plot_box_curve, plot_coverage, plot_falsification, plot_gamma
 from pipeline.study.report import configuration, write_report
-from pipeline.study.results import delta_e_bound
+from pipeline.study.results import bound, with_lower_bound
+from pipeline.study.trade_off import recommendation
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -33,10 +35,13 @@ def _pair(bound: float, mc: float, invalid: dict | None = None) -> dict:
             "mc_invalid": dict(NO_INVALID)}
 
 
-def _iqc(gamma: float | None, status: str = "verified", beta: float | None = None) -> dict:
-    return {"gamma": gamma, "verified": status == "verified", "status": status,
-            "message": "" if status == "verified" else f"no result ({status})", "lmi_dim": 18,
-            "seconds": 0.7, "beta": beta}
+def _iqc(gamma: float | None, status: str = "verified", beta: float | None = None, lower: float | None = None,
+         setting: str | None = None, scale: float = 1.0) -> dict:
+    entry = {"gamma": gamma, "verified": status == "verified", "status": status,
+             "message": "" if status == "verified" else f"no result ({status})", "lmi_dim": 18, "seconds": 0.7}
+    frozen = ({"status": "computed", "gamma": lower, "point": {"p": 0.5, "q": -0.25}, "found_by": "corner",
+               "stable": True, "seconds": 1.5} if lower is not None else {"status": "failed", "gamma": None})
+    return with_lower_bound(entry, frozen, delta_e=setting if beta is not None else None, beta=beta, box_scale=scale)
 
 
 def results(ms=(0, 1, 2, 6)) -> dict:
@@ -66,8 +71,10 @@ def results(ms=(0, 1, 2, 6)) -> dict:
         "sandwich": {"gain": 0.9071, "curve": [0.5, 0.8, 0.9071], "seconds": 1.0, "agent": "cmaes",
                      "n_simulations": 3, "invalid": {"total": 1, "left_envelope": 1, "scheduling": 0, "diverged": 0},
                      "horizon_s": 120.0},
-        "iqc": {"0-nominal": _iqc(89.41), "0-error": _iqc(89.49, beta=0.22),
-                "6-nominal": _iqc(771.4), "6-error": _iqc(None, "timeout", beta=0.055)},
+        "iqc": {"0-nominal": _iqc(89.41, lower=89.0), "0-eom": _iqc(89.45, beta=0.1235, lower=89.0, setting="eom"),
+                "0-iqc": _iqc(89.49, beta=0.22, lower=89.0, setting="iqc"), "6-nominal": _iqc(771.4, lower=80.0),
+                "6-eom": _iqc(None, "timeout", beta=0.0101, lower=80.0, setting="eom"),
+                "6-iqc": _iqc(None, "timeout", beta=0.055, lower=80.0, setting="iqc")},
         "models": {m: {"delta_size": {0: 0, 1: 16, 2: 33, 6: 35}[m], "block_sizes": {}, "bounds": {}} for m in ms},
         "disturbance": {"channels": ["wind_n", "gust_u"], "units": ["m/s", "unit Dryden intensity"],
                         "scale": [1.0, 1.5], "hinf_by_group": {"wind": 12.5, "gust": 3.25}},
@@ -78,11 +85,12 @@ def results(ms=(0, 1, 2, 6)) -> dict:
                                                                      if int(k.split("-")[0]) in ms}}
 
 
-def test_beta_is_the_larger_bound_of_the_iqc_pair():
+def test_beta_is_the_larger_bound_of_a_pair():
     entry = results()["error_gain"][1]
-    assert delta_e_bound(entry) == pytest.approx(0.275)        # Monte Carlo's 1.1 x 0.25, not the eom pair's
+    assert bound(entry["iqc"]) == pytest.approx(0.275)         # Monte Carlo's 1.1 x 0.25
+    assert bound(entry["eom"]) == pytest.approx(0.0601)        # the agent's, above Monte Carlo's 0.9 x
     entry["iqc"].pop("mc_bound")
-    assert delta_e_bound(entry) == 0.25
+    assert bound(entry["iqc"]) == 0.25
 
 
 def test_findings_judge_ii_on_the_eom_pair_and_state_the_sandwich():
@@ -135,16 +143,25 @@ def test_report_md_is_for_a_reader(tmp_path):
     for symbol in ("T_L, V_L", "V_i, L_v", "MD discrepancy", "Delta_E", "gamma", "rho, l", "mu, m", "H"):
         assert f"- **{symbol}**:" in text
     assert "0.1235" in text and "0.123456" not in text            # four significant digits
-    # Table II: both pairs with the invalid runs; Table III: a dash and the status, never None
+    # Table II: both pairs with the invalid runs; Table III: each gamma beside its lower bound, a dash and the
+    # status where there is none, never None
     assert "| 0 | 0 | eom | 0.1235 | 0.1111 | 8 | 3 (2 left H, 1 rho/mu out of the IQC bounds) / 0 |" in text
     assert "| 0 | 0 | iqc | 0.2 | 0.22 | 8 | 0 / 0 |" in text
-    assert "| 6 | - | 771.4 | timeout / verified |" in text
-    assert "| 1 | - | - | not analysed / not analysed |" in text
+    assert "| 0 | 0 | none | - | 89 <= 89.41 | 1.005 | verified | 18 | 0.7 |" in text
+    assert "| 0 | 0 | iqc pair's (the whole nonlinear loop) | 0.22 | 89 <= 89.49 | 1.006 | verified |" in text
+    assert "| 6 | 35 | eom pair's (EOM only, the paper's) | 0.0101 | 80 <= (timeout) | - | timeout |" in text
+    assert "| 1 | 16 | none | - | - <= (not analysed) | - | not analysed | - | - |" in text
+    assert "m = 6: 80, found at the corner (p = 0.5, q = -0.25) in 1.5 s" in text
+    assert "Inconsistent" not in text and "gamma against the size" not in text
     assert "| wind_n | m/s | 1 |" in text and "| gust | 3.25 |" in text
     assert "over a horizon of 120 s in 3 simulations (1 (1 left H) of them cut short" in text
     assert "||x_bar|| / ||d|| = 0.9071" in text
     report = json.loads(paths["json"].read_text())
     assert report["error_gain"]["0"]["eom"]["agent_bound"] == 0.123456789      # full data kept
+    expected = {"delta_e": "iqc", "beta": 0.055, "lower_bound": 80.0, "lower_bound_point": {"p": 0.5, "q": -0.25},
+                "ratio": None}
+    assert {k: report["iqc"]["6-iqc"][k] for k in expected} == expected
+    assert report["iqc"]["0-nominal"]["delta_e"] is None and report["iqc"]["0-nominal"]["ratio"] == 89.41 / 89.0
     assert report["configuration"] == {"name": "quick", "changed": ["iqc.ms"], "file": "my.toml"}
     for name in ("gamma.png", "delta_e.png", "falsification.png", "coverage.png", "cfnn_loss.png"):
         assert (tmp_path / name).stat().st_size > 0
@@ -183,12 +200,12 @@ def test_coverage_plot_has_ticks_and_a_colour_bar():
 
 def test_table_iii_names_the_gammas_verified_above_their_grid_optimum(tmp_path):
     res = results()
-    res["iqc"]["0-error"] |= {"above_grid_solution": True,
-                              "message": "verified with gamma^2 raised 0.98% above the last round's grid solution"}
+    res["iqc"]["0-iqc"] |= {"above_grid_solution": True,
+                            "message": "verified with gamma^2 raised 0.98% above the last round's grid solution"}
     config = load_config(quick=True)
     text = write_report(res, config, tmp_path, quick=True)["md"].read_text()
     assert "Gammas verified only above their grid solution" in text
-    assert "- 0-error: verified with gamma^2 raised 0.98% above the last round's grid solution" in text
+    assert "- 0-iqc: verified with gamma^2 raised 0.98% above the last round's grid solution" in text
     plain = write_report(results(), config, tmp_path / "plain", quick=True)["md"].read_text()
     assert "Gammas verified only above" not in plain
 
@@ -196,15 +213,15 @@ def test_table_iii_names_the_gammas_verified_above_their_grid_optimum(tmp_path):
 def test_finding_iv_blames_a_loose_verification_not_the_solver():
     res = results()
     res["iqc"]["0-nominal"] |= {"above_grid_solution": True, "gamma_grid": 88.5}
-    res["iqc"]["0-error"] |= {"gamma": 89.0, "gamma_grid": 88.9}
+    res["iqc"]["0-iqc"] |= {"gamma": 89.0, "gamma_grid": 88.9}
     iv = findings(res)["iv_gamma_with_error_at_least_without"]
-    assert iv["holds"] is False
+    assert iv["holds"] is False and iv["per_setting"]["eom"]["holds"] is True
     assert "verified only above its grid solution" in iv["reason"] and "88.9 against 88.5 at m = 0" in iv["reason"]
     assert "solver accuracy" not in iv["reason"]
     res["iqc"]["0-nominal"]["above_grid_solution"] = False
-    res["iqc"]["0-error"]["above_grid_solution"] = True   # a raised gamma with Delta_E explains nothing
+    res["iqc"]["0-iqc"]["above_grid_solution"] = True     # a raised gamma with Delta_E explains nothing
     assert "solver accuracy problem at m = 0" in findings(res)["iv_gamma_with_error_at_least_without"]["reason"]
-    res["iqc"]["0-error"]["above_grid_solution"] = False
+    res["iqc"]["0-iqc"]["above_grid_solution"] = False
     assert "solver accuracy problem at m = 0" in findings(res)["iv_gamma_with_error_at_least_without"]["reason"]
 
 
@@ -215,7 +232,9 @@ def test_report_sentences_say_why_and_compare_the_cfnn_with_its_pca_start(tmp_pa
     res["disturbance"]["hinf_by_group_physical"] = {"wind": 12.5, "gust": 30.0}
     text = write_report(res, load_config(quick=True), tmp_path, quick=True)["md"].read_text()
     iv = next(line for line in text.splitlines() if line.startswith("- (iv)"))
-    assert "holds: gamma with Delta_E against without: 89.49 against 89.41 at m = 0." in iv
+    assert ("with the iqc pair's bound, holds: gamma with Delta_E against without: 89.49 against 89.41 at m = 0."
+            in iv)
+    assert "with the eom pair's bound, holds: gamma with Delta_E against without: 89.45 against 89.41" in iv
     assert ("Not checked where there is no pair of verified gammas: at m = 1, 2, the IQC analysis did not run "
             "for them (iqc.ms); at m = 6, the analysis with Delta_E ended 'timeout', the one without 'verified'"
             in iv)
@@ -240,4 +259,60 @@ def test_falsification_plot_keeps_its_legend_off_the_curves_and_shows_small_and_
     assert sandwich.yaxis.get_major_formatter().get_useOffset() is False
     low, high = sandwich.get_ylim()
     assert low == pytest.approx(0.95 * 1.67393) and high == pytest.approx(1.05 * 1.67393)
+    plt.close(fig)
+
+
+def _with_delta_e(res: dict, m: int, label: str, gamma: float | None, status: str = "verified",
+                  lower: float | None = 2.0) -> None:
+    res["iqc"][f"{m}-{label}"] = _iqc(gamma, status, beta=0.1, lower=lower, setting=label)
+
+
+def test_finding_vi_recommends_the_smallest_delta_within_ten_percent_of_the_least():
+    res = results()
+    for label in ("eom", "iqc"):     # the paper's Table III with Delta_E: 12.13, 6.72, 6.84, 7.19
+        for m, gamma in zip((0, 1, 2, 6), (12.13, 6.72, 6.84, 7.19)):
+            _with_delta_e(res, m, label, gamma)
+    vi = findings(res)["vi_recommended_lft"]
+    assert vi["recommended"] == {"eom": 1, "iqc": 1} and vi["decided"] == {"eom": True, "iqc": True}
+    assert ("with the eom pair's bound: m = 1 (Delta size 16): its gamma 6.72 is within 10% of the least, 6.72 "
+            "at m = 1; verified within it also m = 2, 6, with larger Deltas") in vi["text"]
+    _with_delta_e(res, 0, "iqc", 7.3)            # within 7.392: the linearised model (no Delta) suffices
+    vi = recommendation(res)
+    assert vi["recommended"] == {"eom": 1, "iqc": 0}
+
+
+def test_finding_vi_says_what_an_unverified_analysis_leaves_open():
+    res = results()           # m = 0 verified 89.45 (eom), m = 6 timed out with the frozen lower bound 80
+    eom = recommendation(res)["per_setting"]["eom"]
+    assert eom["decided"] is False and eom["recommended"] == 0 and eom["undecided"] == [6]
+    assert ("the verified gammas point to m = 0 (Delta size 0): its gamma 89.45 is within 10% of the least, 89.45 "
+            "at m = 0; not decided, since m = 6 (timeout; frozen lower bound 80) could still be verified") \
+        in eom["text"]
+    for label in ("eom", "iqc"):        # 85 x 1.1 > 89.49: no gamma of m = 6 can displace m = 0
+        _with_delta_e(res, 6, label, None, "timeout", lower=85.0)
+    vi = recommendation(res)
+    assert vi["decided"] == {"eom": True, "iqc": True} and vi["recommended"] == {"eom": 0, "iqc": 0}
+    assert "m = 6 (timeout, but its frozen lower bound 85 rules it out)" in vi["text"]
+    for label in ("eom", "iqc"):
+        _with_delta_e(res, 0, label, None, "infeasible")
+    vi = recommendation(res)
+    assert vi["recommended"] == {"eom": None, "iqc": None}
+    assert "with the iqc pair's bound, no gamma was verified (m = 0 infeasible; m = 6 timeout)" in vi["text"]
+
+
+def test_table_iii_flags_a_gamma_below_its_lower_bound_and_the_box_curve_is_reported(tmp_path):
+    res = results()
+    res["iqc"]["0-nominal"] = _iqc(88.0, lower=89.0)
+    res["box_curve"] = {0: [_iqc(g, lower=lb, scale=s) for s, g, lb in ((0.5, 3.0, 2.0), (1.0, 89.41, 89.0))],
+                        6: [_iqc(None, "timeout", lower=40.0, scale=0.5), _iqc(771.4, lower=80.0)]}
+    text = write_report(res, load_config(quick=True), tmp_path, quick=True)["md"].read_text()
+    assert "Inconsistent: the verified gamma of 0-nominal lies below its frozen lower bound" in text
+    assert "## gamma against the size of the certified box" in text
+    assert "| m | scale 0.5 | scale 1 |" in text
+    assert "| 0 | 2 <= 3 | 89 <= 89.41 |" in text and "| 6 | 40 <= (timeout) | 80 <= 771.4 |" in text
+    assert "the error envs end a run whose model scheduling leaves the box" in text
+    assert (tmp_path / "box_curve.png").stat().st_size > 0
+    fig = plot_box_curve(plt, res)
+    assert fig.axes[0].get_yscale() == "log"                 # 2 to 771: decades
+    assert "m = 6: frozen lower bound" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     plt.close(fig)

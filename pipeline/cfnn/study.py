@@ -23,6 +23,7 @@ from lftgym.polylpv import PolyLPV
 from lftgym.systems.uas import eom, trim
 from lftgym.systems.uas.closed_loop import ClosedLoop
 from lftgym.systems.uas.envelope import default_envelope, flight_variables
+from lftgym.systems.uas.reference import relative_state
 from pipeline.cfnn.pca import PCAReduction
 from pipeline.cfnn.training import CFNN
 from pipeline.lft import realize as realize_lft
@@ -69,12 +70,14 @@ def uas_flights(*, n_flights: int, duration: float, seed: int = 0) -> tuple[np.n
     Half the flights in light, half in moderate turbulence; each with a random horizontal steady
     wind up to 3 m/s, a flight-path-angle history with control points in [-10, 10] deg (ending
     level) and a heading history that random-walks by up to 45 deg per control point within
-    [-90, 90] deg. Flights that diverge or leave the default envelope are dropped.
+    [-90, 90] deg. Flights that diverge or leave the default envelope are dropped. The states are
+    relative to the path (:func:`lftgym.systems.uas.reference.relative_state`; H bounds the heading
+    relative to the reference's).
 
     Returns
     -------
     z : array, shape (kept, steps, 18)
-        ``[x_bar; u_bar]`` histories.
+        ``[x_bar; u_bar]`` histories, ``x_bar`` relative to the path.
     info : dict
         ``flights``, ``kept``, ``seconds``.
     """
@@ -98,9 +101,10 @@ def uas_flights(*, n_flights: int, duration: float, seed: int = 0) -> tuple[np.n
         loop = ClosedLoop(turbulence=turbulence)
         flight = loop.simulate(steady_wind=wind, fpa_points=fpa, heading_points=heading * deg,
                                duration=duration, seed=int(rng.integers(2**31)))
-        inside = envelope.contains(flight_variables(loop, flight.x_bar, flight.u_bar)).all(axis=1)
+        x_rel = relative_state(flight.x_bar, flight.tracking_error)
+        inside = envelope.contains(flight_variables(loop, x_rel, flight.u_bar)).all(axis=1)
         ok = inside & ~flight.diverged
-        kept.append(np.concatenate([flight.x_bar, flight.u_bar], axis=-1)[ok])
+        kept.append(np.concatenate([x_rel, flight.u_bar], axis=-1)[ok])
     z = np.concatenate(kept, axis=0)
     return z, {"flights": int(n_flights), "kept": int(z.shape[0]), "seconds": time.perf_counter() - start}
 

@@ -5,17 +5,26 @@ The SLTV blocks get the ranges and rate bounds taken from the coverage data
 block ``E`` from the loop's outputs to its inputs (:func:`pipeline.interconnect.add_error_block`)
 with the falsified bound beta, and the sensor-noise channels get the banded white noise IQC. The
 result is summarised as the study reports it (:meth:`pipeline.iqc.result.IQCResult.summary`).
+Beside every gamma stands its lower bound: the worst frozen-parameter gain over the same box
+(:func:`frozen_closed_loop`).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import asdict
 
 from lftgym.lft import LFT
 from pipeline.interconnect import add_error_block
 from pipeline.iqc.analysis import analyze
+from pipeline.iqc.frozen import frozen_bound
 from pipeline.iqc.uncertainty import SLTV, BandedWhite, L2Gain, NormBounded
+
+
+def _signals(white_channels: Sequence[int], omega: float, poles: Sequence[float]) -> list[BandedWhite]:
+    """The banded white noise IQC on ``white_channels`` (none without channels)."""
+    return [BandedWhite(channels=white_channels, omega=omega, poles=tuple(poles))] if white_channels else []
 
 
 def analyze_closed_loop(closed: LFT, bounds: dict, beta: float | None, *, white_channels: Sequence[int],
@@ -49,17 +58,34 @@ def analyze_closed_loop(closed: LFT, bounds: dict, beta: float | None, *, white_
         :meth:`~pipeline.iqc.result.IQCResult.summary` with the seconds of the analysis, ``beta``,
         the Delta size and the number of states of the analysed LFT.
     """
-    unc = {}
-    for name, b in bounds.items():
-        rate = b["rate"] if rate_bounds else None
-        unc[name] = SLTV(tuple(b["range"]), rate=rate, basis_length=basis_length, pole=pole)
+    unc = {name: SLTV(tuple(b["range"]), rate=b["rate"] if rate_bounds else None, basis_length=basis_length,
+                      pole=pole) for name, b in bounds.items()}
     lft = closed
     if beta is not None:
         lft = add_error_block(closed, "E")
         unc["E"] = NormBounded(beta, nonlinear=nonlinear_error, shape=(closed.ny, closed.nu))
-    signals = [BandedWhite(channels=white_channels, omega=omega, poles=tuple(poles))] if white_channels else []
     start = time.perf_counter()
-    outcome = analyze(lft, unc, L2Gain(), solver=solver, signals=signals, method=method, grid=grid,
-                      max_rounds=max_rounds, eps=eps).summary()
+    outcome = analyze(lft, unc, L2Gain(), solver=solver, signals=_signals(white_channels, omega, poles),
+                      method=method, grid=grid, max_rounds=max_rounds, eps=eps).summary()
     return {**outcome, "seconds": time.perf_counter() - start, "beta": beta, "delta_size": lft.size,
             "n_states": lft.nx}
+
+
+def frozen_closed_loop(closed: LFT, bounds: dict, *, white_channels: Sequence[int], omega: float,
+                       poles: Sequence[float], points_per_axis: int) -> dict:
+    """The frozen-parameter lower bound of every gamma of ``closed`` over the box of ``bounds``
+    (:func:`pipeline.iqc.frozen.frozen_bound`, with the signal IQC of :func:`analyze_closed_loop`).
+
+    Delta_E at 0 and constant parameters are admissible for every analysis of the closed loop, with
+    Delta_E or without, so one bound serves them all.
+
+    Returns
+    -------
+    dict
+        The fields of :class:`~pipeline.iqc.frozen.FrozenBound` (``gamma`` the lower bound, ``point``
+        the worst frozen parameters, ...) and ``status`` "computed".
+    """
+    box = {name: SLTV(tuple(b["range"])) for name, b in bounds.items()}      # a frozen point ignores the rates
+    found = frozen_bound(closed, box, L2Gain(), signals=_signals(white_channels, omega, poles),
+                         points_per_axis=points_per_axis)
+    return {**asdict(found), "status": "computed"}

@@ -179,8 +179,11 @@ class UASCase(Case):
 
         The agent maximises the spread V over the env's manoeuvre (initial deviation, steady wind,
         FPA and turn-rate histories, ``lftgym.envs.coverage``); the ``cfg.database`` runs with the
-        largest spreads (all runs if None) are replayed for their in-envelope samples and
-        simulation steps, and with ``cfg.mirror`` their lateral mirror images are flown too.
+        largest spreads (all runs if None) are replayed for their in-envelope samples, their
+        reference headings and simulation steps, and with ``cfg.mirror`` their lateral mirror
+        images are flown too. The samples are the state relative to the path
+        (:func:`lftgym.systems.uas.reference.relative_state`): the heading relative to the
+        reference's, which is what H bounds and the models are scheduled on.
         """
         import agents
         from lftgym.envs import Coverage
@@ -200,19 +203,20 @@ class UASCase(Case):
             more, more_infos = mirrored.evaluate(params, return_info=True)
             spreads, infos = np.r_[spreads, more], infos + more_infos
         cols = uas_envelope_columns(self.envelope)
-        runs, steps, unit = [], [], []
+        runs, steps, unit, headings = [], [], [], []
         for info in infos:
             samples = info.get("samples") or {"x_bar": np.zeros((0, 12)), "u_bar": np.zeros((0, 6)),
-                                              "step": np.zeros(0, int)}
-            x_bar, u_bar = samples["x_bar"], samples["u_bar"]
+                                              "psi_ref": np.zeros(0), "step": np.zeros(0, int)}
+            x_bar, u_bar = samples["x_bar"], samples["u_bar"]          # x_bar relative to the path
             runs.append(np.concatenate([x_bar, u_bar], axis=1))
             steps.append(np.asarray(samples["step"], dtype=int))
+            headings.append(np.asarray(samples["psi_ref"], dtype=float))
             unit.append(self.envelope.normalise(uas_absolute(self.loop, x_bar, u_bar, cols)))
         v_h = uniform_spread(*env.deviation_bounds(), env.horizon)
         return CoverageData(runs, steps, unit, np.asarray(spreads, float), v_h, result.curve,
                             result.n_simulations + len(infos),
                             f"{cfg.agent} on Coverage-v0" + (" with lateral mirror images" if cfg.mirror else ""),
-                            {"best_spread": result.best_objective})
+                            {"best_spread": result.best_objective}, headings)
 
     def _env(self, pair, cfg: ErrorGainConfig) -> ErrorGain:
         """The env on ``pair`` searching ``cfg.signals`` (default: every channel of d) in the

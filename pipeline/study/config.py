@@ -235,6 +235,17 @@ class IQCConfig:
     """Delta_E nonlinear (static multiplier) or LTI."""
     margin: float = 0.0
     """Relative margin added to the SLTV bounds of the data (0: the data's range)."""
+    delta_e: list[str] = field(default_factory=lambda: ["eom", "iqc"])
+    """The Delta_E settings of Table III, each analysed beside the analysis without Delta_E: "eom"
+    (the eom pair's bound: the EOM modelling error only, the paper's setting) and "iqc" (the iqc
+    pair's bound: sound for the whole nonlinear loop). Each must be among ``error_gain.pairs``."""
+    frozen_points_per_axis: int = 3
+    """Grid levels per parameter of the frozen lower bound beside every gamma
+    (:func:`pipeline.iqc.frozen.frozen_bound`: centre, corners, the grid, then a local search)."""
+    box_scales: list[float] = field(default_factory=list)
+    """gamma against the size of the certified box: for each analysed m, the analysis without
+    Delta_E and the frozen bound with the SLTV ranges scaled about their centres by each of these
+    (in (0, 1]; 1 is the analysis of Table III), e.g. [0.25, 0.5, 0.75, 1.0]; empty: none."""
 
 
 @dataclass

@@ -1,9 +1,12 @@
-"""The paper's findings (i)-(v) checked on the numbers of one study run (the ``findings`` of the report).
+"""The paper's findings (i)-(v) checked on the numbers of one study run (the ``findings`` of the report),
+and the choice (vi) the study exists to make.
 
 (i) the CFNN's training loss T_L grows as m shrinks; (ii) the Delta_E bound shrinks as m grows
 (judged on the ``eom`` pair where every m has it); (iii) falsification's bound is at least Monte
-Carlo's at equal budget; (iv) gamma with Delta_E is at least gamma without; (v) the falsified lower
-bound of the nonlinear loop's gain is at most gamma with Delta_E (the sandwich). Each finding has
+Carlo's at equal budget; (iv) gamma with Delta_E is at least gamma without (with each pair's
+bound); (v) the falsified lower bound of the nonlinear loop's gain is at most gamma with the iqc
+pair's Delta_E (the sandwich); (vi) which LFT the numbers recommend, in each Delta_E setting
+(:func:`pipeline.study.trade_off.recommendation`). Each finding has
 ``holds`` (true / false, or null when this run has too few numbers to check it), ``text`` (the
 sentence of report.md, with the reason where it does not hold) and the numbers behind it.
 """
@@ -12,7 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.study.results import bound, iqc_entry, ms_text, sig4
+from pipeline.study.results import bound, iqc_entry, ms_text, settings_of, sig4
+from pipeline.study.trade_off import WITHIN, recommendation
 
 #: relative tolerance of the comparisons in the findings (solver accuracy)
 RTOL = 1e-6
@@ -126,12 +130,14 @@ def _why_unverified(pair: tuple[str, str]) -> str:
     return f"the analysis with Delta_E ended {pair[0]!r}, the one without {pair[1]!r}"
 
 
-def _finding_iv(res: dict) -> dict:
+def _finding_iv_in(res: dict, setting: str) -> dict:
+    """Finding (iv) with the ``setting`` pair's Delta_E bound."""
     ms = sorted(res["error_gain"])
-    gammas = {m: {"without": iqc_entry(res, m, "nominal")["gamma"], "with": iqc_entry(res, m, "error")["gamma"],
-                  "status_without": iqc_entry(res, m, "nominal")["status"], "status_with": iqc_entry(res, m, "error")["status"],
+    gammas = {m: {"without": iqc_entry(res, m, "nominal")["gamma"], "with": iqc_entry(res, m, setting)["gamma"],
+                  "status_without": iqc_entry(res, m, "nominal")["status"],
+                  "status_with": iqc_entry(res, m, setting)["status"],
                   "verified_without": iqc_entry(res, m, "nominal")["verified"],
-                  "verified_with": iqc_entry(res, m, "error")["verified"]} for m in ms}
+                  "verified_with": iqc_entry(res, m, setting)["verified"]} for m in ms}
     both = [m for m in ms if gammas[m]["verified_with"] and gammas[m]["verified_without"]]
     out = {"gamma": gammas, "checked_m": both}
     unverified: dict[str, list[int]] = {}
@@ -153,7 +159,7 @@ def _finding_iv(res: dict) -> dict:
     tight = [m for m in bad if m not in loose]
     parts = []
     if loose:
-        optima = ", ".join(f"{sig4(iqc_entry(res, m, 'error').get('gamma_grid'))} against "
+        optima = ", ".join(f"{sig4(iqc_entry(res, m, setting).get('gamma_grid'))} against "
                            f"{sig4(iqc_entry(res, m, 'nominal').get('gamma_grid'))} at m = {m}" for m in loose)
         parts.append(f"at {ms_text(loose)} the gamma without Delta_E was verified only above its grid solution "
                      f"(Table III), so the two bounds are not equally tight; their grid solutions, with against "
@@ -166,17 +172,34 @@ def _finding_iv(res: dict) -> dict:
             "text": f"does not hold: gamma with Delta_E against without: {listing}; {reason}{rest}"}
 
 
-def _finding_v(res: dict, gammas: dict) -> dict:
-    s = res["sandwich"]
-    gain = s["gain"]
-    ms = sorted(gammas)
-    upper = {m: gammas[m]["with"] for m in ms}
-    ratios = {m: gain / upper[m] for m in ms if gammas[m]["verified_with"] and upper[m]}
+def _finding_iv(res: dict) -> dict:
+    """Finding (iv) in each Delta_E setting of the run (the iqc pair's first: the sound one)."""
+    settings = sorted(settings_of(res), key=lambda s: s != "iqc")
+    if not settings:
+        return {"holds": None, "gamma": {}, "per_setting": {}, "reason": "no analysis with Delta_E ran",
+                "text": "not checked: no analysis with Delta_E ran (iqc.delta_e)"}
+    per = {s: _finding_iv_in(res, s) for s in settings}
+    verdicts = [p["holds"] for p in per.values()]
+    holds = False if False in verdicts else True if True in verdicts else None
+    text = "; ".join(f"with the {s} pair's bound, {p['text']}" for s, p in per.items())
+    out = {"holds": holds, "per_setting": per, "gamma": per[settings[0]]["gamma"], "setting": settings[0],
+           "text": text}
+    reasons = [f"{s}: {p['reason']}" for s, p in per.items() if p.get("reason")]
+    return {**out, "reason": "; ".join(reasons)} if reasons else out
+
+
+def _finding_v(res: dict) -> dict:
+    """The sandwich against gamma with the iqc pair's bound (the one sound for the nonlinear loop)."""
+    ms = sorted(res["error_gain"])
+    gain = res["sandwich"]["gain"]
+    upper = {m: iqc_entry(res, m, "iqc")["gamma"] for m in ms}
+    ratios = {m: gain / upper[m] for m in ms if iqc_entry(res, m, "iqc")["verified"] and upper[m]}
     out = {"falsified_gain": gain, "gamma_with_error": upper, "ratio": ratios,
            "violations": [m for m, r in ratios.items() if r > 1 + RTOL]}
     if not ratios:
-        return {**out, "holds": None, "reason": "no gamma with Delta_E was verified",
-                "text": f"not checked: no gamma with Delta_E was verified (falsified lower bound {sig4(gain)})"}
+        return {**out, "holds": None, "reason": "no gamma with the iqc pair's Delta_E was verified",
+                "text": f"not checked: no gamma with the iqc pair's Delta_E was verified (falsified lower bound "
+                        f"{sig4(gain)})"}
     listing = "; ".join(f"m = {m}: {sig4(gain)} <= gain <= {sig4(upper[m])} (ratio {sig4(r)}, gap a factor "
                         f"{sig4(1 / r) if r > 0 else '-'})" for m, r in ratios.items())
     if not out["violations"]:
@@ -191,7 +214,7 @@ def _finding_v(res: dict, gammas: dict) -> dict:
 
 
 def findings(res: dict) -> dict[str, dict]:
-    """The paper's findings (i)-(v) checked on the results of a run.
+    """The paper's findings (i)-(v) checked on the results of a run, and the choice (vi) made from them.
 
     Each entry: ``holds`` (True, False or None when not checkable), ``text`` (the sentence of the
     report), ``reason`` where it does not hold or is not checked, and the numbers behind it.
@@ -200,7 +223,8 @@ def findings(res: dict) -> dict[str, dict]:
            "ii_error_bound_shrinks_as_m_grows": _finding_ii(res),
            "iii_falsification_beats_monte_carlo": _finding_iii(res),
            "iv_gamma_with_error_at_least_without": _finding_iv(res)}
-    out["v_sandwich_falsified_gain_below_gamma"] = _finding_v(res, out["iv_gamma_with_error_at_least_without"]["gamma"])
+    out["v_sandwich_falsified_gain_below_gamma"] = _finding_v(res)
+    out["vi_recommended_lft"] = recommendation(res)
     return out
 
 
@@ -210,4 +234,6 @@ FINDING_NAMES = {"i_training_loss_grows_as_m_shrinks": "(i) T_L grows as m shrin
                                                         "equal budget",
                  "iv_gamma_with_error_at_least_without": "(iv) gamma with Delta_E >= gamma without",
                  "v_sandwich_falsified_gain_below_gamma": "(v) falsified lower bound of the nonlinear loop's "
-                                                          "gain <= gamma with Delta_E"}
+                                                          "gain <= gamma with the iqc pair's Delta_E",
+                 "vi_recommended_lft": f"(vi) the LFT to use: the smallest Delta whose gamma with Delta_E is within "
+                                       f"{WITHIN:.0%} of the least"}

@@ -1,5 +1,6 @@
 """The study's plots: CFNN losses, the falsification curves, the Delta_E bounds, gamma against the
-sandwich's lower bound, and the coverage of the envelope (PNG files beside ``report.md``).
+frozen and the sandwich's lower bounds, gamma against the size of the certified box (with
+``iqc.box_scales``), and the coverage of the envelope (PNG files beside ``report.md``).
 """
 
 from __future__ import annotations
@@ -8,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.study.results import PAIR_TEXT, PAIRS, iqc_entry, pairs_of, sig4
+from pipeline.study.results import PAIR_TEXT, PAIRS, iqc_entry, pairs_of, settings_of, sig4
+from pipeline.study.trade_off import SETTING_TEXT
 
 
 def _m_label(res: dict) -> str:
@@ -46,6 +48,8 @@ def write_plots(res: dict, out: Path) -> list[str]:
         save(plot_falsification(plt, res), "falsification.png")
         save(plot_error_bounds(plt, res), "delta_e.png")
         save(plot_gamma(plt, res), "gamma.png")
+    if res.get("box_curve"):
+        save(plot_box_curve(plt, res), "box_curve.png")
     unit = np.asarray(res["coverage"]["unit_samples"])
     if unit.size:
         save(plot_coverage(plt, res, unit), "coverage.png", dpi=90)
@@ -153,19 +157,21 @@ def plot_error_bounds(plt, res: dict):
 
 
 def plot_gamma(plt, res: dict):
-    """Bars per chosen m: gamma with and without Delta_E; a line: the sandwich's lower bound."""
+    """Bars per chosen m: gamma without Delta_E and with each pair's bound; a tick over each m: its
+    frozen lower bound; a line: the sandwich's lower bound."""
     ms = sorted(res["error_gain"])
     gain = res["sandwich"]["gain"]
-    series = [("gamma with Delta_E", [iqc_entry(res, m, "error") for m in ms], "C3"),
-              ("gamma without Delta_E", [iqc_entry(res, m, "nominal") for m in ms], "C0")]
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(ms) + 4), 4))
-    width = 0.38
+    colours = {"nominal": "C0", "eom": "C2", "iqc": "C3"}
+    series = [(f"gamma, Delta_E: {SETTING_TEXT[label]}", [iqc_entry(res, m, label) for m in ms], colours[label])
+              for label in ["nominal", *settings_of(res)]]
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.5 * len(ms) + 4), 4))
+    width = 0.8 / len(series)
     x = np.arange(len(ms))
     heights = [gain]
     for j, (label, entries, colour) in enumerate(series):
         ys = np.array([e["gamma"] if e["verified"] and e["gamma"] is not None else np.nan for e in entries])
         heights += list(ys[np.isfinite(ys)])
-        pos = x + (j - 0.5) * width
+        pos = x + (j - 0.5 * (len(series) - 1)) * width
         ax.bar(pos, np.nan_to_num(ys), width, color=colour, label=label)
         for p, y, e in zip(pos, ys, entries):
             if np.isfinite(y):
@@ -175,6 +181,12 @@ def plot_gamma(plt, res: dict):
                 ax.annotate(e["status"], (p, 0.02), xycoords=("data", "axes fraction"), ha="center",
                             va="bottom", fontsize=7, rotation=90, color=colour,
                             bbox={"fc": "white", "ec": "none", "pad": 1})
+    lower = np.array([iqc_entry(res, m, "nominal").get("lower_bound") or np.nan for m in ms], float)
+    shown = np.isfinite(lower)
+    if shown.any():
+        heights += list(lower[shown])
+        ax.hlines(lower[shown], x[shown] - 0.45, x[shown] + 0.45, color="k", lw=2.0,
+                  label="frozen lower bound of every gamma of m")
     ax.axhline(gain, color="k", ls="--", lw=1.2, label=f"falsified lower bound {sig4(gain)} (sandwich)")
     ax.set_xticks(x, [str(m) for m in ms])
     ax.set_xlim(-0.7, len(ms) - 0.3)
@@ -186,8 +198,30 @@ def plot_gamma(plt, res: dict):
     else:
         ax.set_ylim(0, 1.15 * max(heights))
     ax.set(ylabel=f"l2 gain from d to {'x_bar' if res['system'] == 'uas' else 'y'}",
-           title="IQC gamma (upper bound) and the falsified lower bound")
+           title="IQC gamma (upper bounds) and the lower bounds")
     ax.grid(True, axis="y", which="both", alpha=0.3)
+    _legend_outside(ax)
+    return fig
+
+
+def plot_box_curve(plt, res: dict):
+    """Per m: verified gamma without Delta_E (solid) and its frozen lower bound (dashed) against the
+    scale of the SLTV box about its centre."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    values = []
+    for k, (m, rows) in enumerate(sorted(res["box_curve"].items(), key=lambda kv: int(kv[0]))):
+        rows = sorted(rows, key=lambda e: e["box_scale"])
+        scale = [e["box_scale"] for e in rows]
+        gamma = [e["gamma"] if e["verified"] and e["gamma"] is not None else np.nan for e in rows]
+        lower = [e["lower_bound"] if e.get("lower_bound") is not None else np.nan for e in rows]
+        values += [v for v in gamma + lower if np.isfinite(v)]
+        ax.plot(scale, gamma, "o-", color=f"C{k}", label=f"m = {m}: verified gamma")
+        ax.plot(scale, lower, "s--", color=f"C{k}", mfc="none", label=f"m = {m}: frozen lower bound")
+    _log_if_wide(ax, values)
+    ax.set(xlabel="scale of the SLTV box about its centre (1: the data's ranges)",
+           ylabel=f"l2 gain from d to {'x_bar' if res['system'] == 'uas' else 'y'}",
+           title="gamma without Delta_E against the size of the certified box")
+    ax.grid(True, which="both", alpha=0.3)
     _legend_outside(ax)
     return fig
 

@@ -2,15 +2,17 @@
 
 Analogues of the paper's tables: I (CFNN losses per m with PCA beside, Delta sizes, times),
 II (the Delta_E bound per m for both error pairs: falsification against Monte Carlo at the same
-budget, with the runs that were not valid witnesses), III (IQC gamma with and without Delta_E per
-m), the sandwich (falsified lower bound of the nonlinear loop's gain against gamma), and the
+budget, with the runs that were not valid witnesses), III (IQC gamma without Delta_E and with each
+pair's bound per m, each beside its frozen lower bound, :mod:`pipeline.study.trade_off`), gamma
+against the size of the certified box (with ``iqc.box_scales``), the sandwich (falsified lower bound of the nonlinear loop's gain against gamma), and the
 findings of the paper checked on this run's numbers (:mod:`pipeline.study.findings`, under
 ``findings`` in the JSON). Every number comes from the run's stages (computed or loaded from the
 cache); nothing is filled in.
 
 The two error pairs of ``res["error_gain"][m]`` (see DESIGN.md, "The worst-case search"):
-``"iqc"`` (the model loop is what the IQC analysis sees; its bound is the Delta_E of the IQC) and
-``"eom"`` (the loops differ only in the EOM; finding (ii) is judged on it).
+``"iqc"`` (the model loop is what the IQC analysis sees; with its bound the nonlinear loop lies
+inside the LFT) and ``"eom"`` (the loops differ only in the EOM, the paper's Delta_E; finding (ii)
+is judged on it). Table III is analysed with each.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from agents.base import jsonable
 from pipeline.study.config import StudyConfig, load_config
 from pipeline.study.findings import FINDING_NAMES, findings
 from pipeline.study.plots import write_plots
-from pipeline.study.results import iqc_entry, ms_text, pairs_of, sig4
+from pipeline.study.results import ms_text, pairs_of, sig4
+from pipeline.study.trade_off import box_curve, table_iii
 
 #: the performance output the gains are measured on
 OUTPUT = "the performance output (x_bar on the UAS, y on a small system)"
@@ -150,7 +153,7 @@ def _markdown(res: dict, found: dict, plots: list[str], run: dict, config: Study
           f"(Table III) ran for {ms_text(analysed) if analysed else 'none of them'}"
           + (f", not for {ms_text(not_analysed)} (the setting iqc.ms limits it)" if not_analysed else "")
           + f".{_not_chosen(config, ch['chosen'])}", ""]
-    L += _table_ii(res) + _table_iii(res) + _sandwich(res, found) + _disturbance(res)
+    L += _table_ii(res) + table_iii(res) + box_curve(res) + _sandwich(res, found) + _disturbance(res)
     L += ["## Stage times", "", "Seconds of the original computation, also when served from the cache.", "",
           "| stage | seconds | from the cache |", "|---|---|---|"]
     for name, st in res["stages"].items():
@@ -205,7 +208,7 @@ def _table_ii(res: dict) -> list[str]:
          "Two error pairs per m: **eom**, where the nonlinear and the model loop differ only in the EOM "
          "(on the UAS they share the aerodynamics, propulsion, actuators, wind and sensors; the paper's "
          "Delta_E; finding (ii) is judged on it), and **iqc**, where the model loop is what the IQC analysis "
-         "sees (its bound is the Delta_E the IQC uses). Bounds are over valid runs and prefixes only: a run "
+         "sees (with its bound the nonlinear loop lies inside the LFT). Table III is analysed with each. Bounds are over valid runs and prefixes only: a run "
          "that left H, whose parameters left the IQC's bounds, or that diverged is cut short there and "
          "counts only up to its last valid sample.", "",
          "| m | Delta size | pair | falsification | Monte Carlo | budget | runs cut short (falsification / MC) "
@@ -222,30 +225,10 @@ def _table_ii(res: dict) -> list[str]:
                      f"| {sig4(e.get('mc_bound'))} | {e['budget']} | {_invalid_text(e.get('agent_invalid'))} / "
                      f"{_invalid_text(e.get('mc_invalid'))} | {_s(e.get('agent_seconds'))} / "
                      f"{_s(e.get('mc_seconds'))} |")
-    L += ["", f"Falsifier: {agent or '-'}; the IQC analysis uses the larger of the two bounds of the iqc pair."
+    L += ["", f"Falsifier: {agent or '-'}; the IQC analyses use the larger of the two bounds of each pair."
           + (" A pair marked (= iqc) repeats the iqc pair: this system has no subsystems beside its EOM, so "
              "the two pairs are one."
              if any(e.get("same_as") for entry in errors.values() for e in entry.values()) else ""), ""]
-    return L
-
-
-def _table_iii(res: dict) -> list[str]:
-    L = ["## Table III: IQC gamma with and without Delta_E", "",
-         "| m | gamma with Delta_E | gamma without | status (with / without) | Delta_E bound used | LMI size "
-         "(with / without) | time s (with / without) |",
-         "|---|---|---|---|---|---|---|"]
-    for m in sorted(res["error_gain"]):
-        w, n = iqc_entry(res, m, "error"), iqc_entry(res, m, "nominal")
-        L.append(f"| {m} | {sig4(w['gamma'])} | {sig4(n['gamma'])} | {w['status']} / {n['status']} "
-                 f"| {sig4(w.get('beta'))} | {sig4(w['lmi_dim'])} / {sig4(n['lmi_dim'])} "
-                 f"| {_s(w['seconds'])} / {_s(n['seconds'])} |")
-    notes = [f"- {key}: {entry['message']}" for key, entry in sorted(res["iqc"].items())
-             if entry.get("message") and not entry.get("verified")]
-    raised = [f"- {key}: {entry['message']}" for key, entry in sorted(res["iqc"].items())
-              if entry.get("above_grid_solution")]
-    L += [""] + (["Analyses without a verified gamma:", ""] + notes + [""] if notes else [])
-    L += ["Gammas verified only above their grid solution (looser than the analysis can give with "
-          "more refinement rounds, iqc.max_rounds):", ""] + raised + [""] if raised else []
     return L
 
 
@@ -260,9 +243,9 @@ def _sandwich(res: dict, found: dict) -> list[str]:
     L = [f"## Sandwich: the nonlinear loop's gain from d to {z}", "",
          f"{s['agent']}{' (model-seeded)' if s.get('model_seed') else ''} searched d{horizon} in {s['n_simulations']} simulations{excluded} and found the "
          f"ratio ||{z}|| / ||d|| = {sig4(s['gain'])}: a lower bound of the nonlinear loop's gain. The IQC gamma "
-         "with Delta_E is an upper bound, so the true gain lies between the two.", ""]
+         "with the iqc pair's Delta_E is an upper bound, so the true gain lies between the two.", ""]
     if item["ratio"]:
-        L += ["| m | lower bound (falsified) | gamma with Delta_E | ratio | upper / lower |", "|---|---|---|---|---|"]
+        L += ["| m | lower bound (falsified) | gamma with the iqc pair's Delta_E | ratio | upper / lower |", "|---|---|---|---|---|"]
         for m, r in item["ratio"].items():
             L.append(f"| {m} | {sig4(s['gain'])} | {sig4(item['gamma_with_error'][m])} | {sig4(r)} "
                      f"| {sig4(1 / r) if r > 0 else '-'} |")
@@ -270,7 +253,7 @@ def _sandwich(res: dict, found: dict) -> list[str]:
               "attribute: the search may not have found the worst disturbance, the IQC bound may be "
               "conservative, or both.", ""]
     else:
-        L += ["No gamma with Delta_E was verified, so the gain has no upper bound in this run.", ""]
+        L += ["No gamma with the iqc pair's Delta_E was verified, so the gain has no upper bound in this run.", ""]
     return L
 
 

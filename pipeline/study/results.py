@@ -1,6 +1,6 @@
 """Reading a study's results (the dict of :meth:`pipeline.study.study.Study.run`): its error pairs, their
-Delta_E bounds and the IQC entries, and the formats of numbers and of lists of m that the report,
-the findings and the plots share.
+Delta_E bounds and the IQC entries with their lower bounds, and the formats of numbers and of lists
+of m that the report, the findings and the plots share.
 """
 
 from __future__ import annotations
@@ -27,20 +27,35 @@ def bound(e: dict) -> float:
     return max(values)
 
 
-def delta_e_bound(entry: dict) -> float:
-    """The Delta_E bound the IQC analysis uses: the ``iqc`` pair's larger bound (agent, Monte Carlo).
-
-    Parameters
-    ----------
-    entry : dict
-        ``res["error_gain"][m]``: ``{"iqc": E, "eom": E}``.
-    """
-    return bound(entry["iqc"])
-
-
 def iqc_entry(res: dict, m: int, label: str) -> dict:
-    """The IQC analysis ``label`` ("nominal" or "error") of m, :data:`NOT_ANALYSED` if the run has none."""
+    """The IQC analysis ``label`` ("nominal", "eom" or "iqc": without Delta_E, with the eom or the iqc
+    pair's bound) of m, :data:`NOT_ANALYSED` if the run has none."""
     return res["iqc"].get(f"{m}-{label}", NOT_ANALYSED)
+
+
+def settings_of(res: dict) -> list[str]:
+    """The Delta_E settings (error pairs whose bound an analysis used) of this run, in the order of :data:`PAIRS`."""
+    return [s for s in PAIRS if any(k.endswith(f"-{s}") for k in res["iqc"])]
+
+
+def with_lower_bound(entry: dict, frozen: dict, *, delta_e: str | None, beta: float | None,
+                     box_scale: float) -> dict:
+    """An analysis' entry with its Delta_E setting and the frozen lower bound beside it.
+
+    Adds ``delta_e`` (None, "eom" or "iqc"), ``beta``, ``box_scale``, ``lower_bound`` (the worst
+    frozen-parameter gain over the box, :func:`pipeline.iqc.closed_loop.frozen_closed_loop`; None
+    where that stage gave none), ``lower_bound_point`` (the worst frozen parameters),
+    ``lower_bound_found_by``, ``lower_bound_stable``, ``lower_bound_status`` and ``ratio``
+    (gamma / lower bound for a verified gamma, else None).
+    """
+    lower = frozen.get("gamma") if frozen.get("status") == "computed" else None
+    ratio = None
+    if entry.get("verified") and entry.get("gamma") is not None and lower is not None and 0 < lower < np.inf:
+        ratio = float(entry["gamma"]) / float(lower)
+    return {**entry, "delta_e": delta_e, "beta": beta, "box_scale": box_scale, "lower_bound": lower,
+            "lower_bound_point": frozen.get("point"), "lower_bound_found_by": frozen.get("found_by"),
+            "lower_bound_stable": frozen.get("stable"), "lower_bound_status": frozen.get("status"),
+            "lower_bound_seconds": frozen.get("seconds"), "ratio": ratio}
 
 
 def sig4(v: Any) -> str:

@@ -3,15 +3,18 @@
 
 :meth:`Stages.run` runs a stage in this process; :meth:`Stages.run_side_by_side` runs independent
 stages (the falsification searches) up to a number at once, each in a forked child
-(:mod:`pipeline.study.child`); :meth:`Stages.run_analyses` schedules the IQC analyses, with and
-without Delta_E, under a time limit. Every stage run is recorded in :attr:`Stages.entries` (key,
-ref, whether it came from the cache, the seconds of its original computation).
+(:mod:`pipeline.study.child`); :meth:`Stages.run_analyses` schedules the IQC stage's jobs
+(:class:`Analysis`: the analyses without Delta_E and with each Delta_E bound, and the frozen
+lower bounds beside them) under a time limit. Every stage run is recorded in
+:attr:`Stages.entries` (key, ref, whether it came from the cache, the seconds of its original
+computation).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from lftgym.errors import LftgymError
@@ -23,6 +26,35 @@ log = logging.getLogger("lftgym.pipeline")
 
 class StageError(LftgymError, RuntimeError):
     """A stage of the study failed; the message names the stage and the module that raised."""
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """One job of the IQC stage (:meth:`Stages.run_analyses`): an analysis or a frozen lower bound.
+
+    Attributes
+    ----------
+    name : str
+        The stage's name (``iqc-m6-eom``, ``frozen-m6``, ...).
+    settings, inputs : dict
+        Its cache key: the settings and the refs of the artefacts it reads.
+    compute : callable
+        ``() -> dict`` with at least ``status`` and ``gamma``; run in a child process.
+    size : int
+        Delta size of its model: the larger start first.
+    rank : int
+        Order among the jobs of one size (lower first).
+    after : str, optional
+        The job it waits for (an analysis with Delta_E waits for the one without).
+    """
+
+    name: str
+    settings: dict
+    inputs: dict[str, str]
+    compute: Callable[[], dict]
+    size: int
+    rank: int = 0
+    after: str | None = None
 
 
 class Stages:
@@ -107,23 +139,25 @@ class Stages:
                     self.entries[name] = art.entry()
         return values
 
-    def run_analyses(self, analysed: list[int], analyse: Callable[[int, float | None], dict], *,
-                     sizes: dict[int, int], betas: dict[int, float], model_keys: dict[int, str], settings: dict,
-                     workers: int, timeout_s: float | None, retry_timeouts: bool) -> dict:
-        """The ``iqc-m<m>-<label>`` stages, up to ``workers`` (``iqc.workers``) analyses at once in child
-        processes: ``analyse(m, beta)`` without Delta_E (label "nominal", ``beta`` None) and with it
-        ("error", ``betas[m]``), each keyed by ``settings``, beta and ``model_keys[m]``.
+    def run_analyses(self, jobs: Sequence[Analysis], *, workers: int, timeout_s: float | None,
+                     retry_timeouts: bool) -> dict[str, dict]:
+        """The IQC stage's :class:`Analysis` jobs, up to ``workers`` (``iqc.workers``) at once in child
+        processes; returns ``name -> value``.
 
-        The largest Delta starts first (the longest analyses). Cached stages are read; an analysis
-        with Delta_E starts once the one without it has ended, and is recorded as infeasible without
+        The ready jobs start largest Delta first (then by ``rank``): the longest analyses. A job
+        with ``after`` starts once that one has ended, and is recorded as infeasible without
         running when that one was (on theta_E = 0 the LMI with Delta_E bounds the one without from
-        above). A failed analysis is reported (its entry, the log), not stored: the next run tries it
-        again. A timeout is stored with status "timeout", marked ``time_limited``, and analysed again
-        by the next run unless ``iqc.retry_timeouts`` is false and its limit was not raised since.
-        Neither ``iqc.timeout_s`` nor ``iqc.retry_timeouts`` is part of the key: a finished analysis
-        does not depend on them.
+        above). Cached stages are read. A failed job is reported (its entry, the log), not stored:
+        the next run tries it again. A timeout is stored with status "timeout", marked
+        ``time_limited``, and run again by the next run unless ``iqc.retry_timeouts`` is false and
+        its limit was not raised since. Neither ``timeout_s`` nor ``retry_timeouts`` is part of a
+        key: a finished analysis does not depend on them. A progress line follows every job that
+        ends (how many of all are done, which are running).
         """
-        settings = {k: v for k, v in settings.items() if k not in ("timeout_s", "retry_timeouts")}
+        names = {job.name for job in jobs}
+        unknown = sorted({job.after for job in jobs if job.after is not None} - names)
+        if unknown:
+            raise StageError(f"IQC jobs wait for {unknown}, which are not among the jobs")
 
         def retry(art: Artefact) -> str | None:
             value = art.value
@@ -135,46 +169,43 @@ class Stages:
                 return f"it timed out under iqc.timeout_s = {value['time_limit']} s, now {timeout_s}"
             return None
 
-        jobs = [(m, label) for m in analysed for label in ("nominal", "error")]
-        done: dict = {}
-        looked_up: dict = {}                           # job -> (key, artefact or None), once each
-        pending = sorted(jobs, key=lambda job: -sizes[job[0]])
+        done: dict[str, dict] = {}
+        keys: dict[str, str] = {}
+        looked_up: dict[str, tuple] = {}               # name -> (key, artefact or None), once each
+        pending = sorted(jobs, key=lambda job: (-job.size, job.rank))
         with Children(workers, timeout_s) as children:
             while pending or children:
                 for job in list(pending):
-                    m, label = job
-                    beta = betas[m]
-                    name = f"iqc-m{m}-{label}"
-                    if label == "error":
-                        if (m, "nominal") not in done:
+                    if job.after is not None:
+                        if job.after not in done:
                             continue
-                        if done[(m, "nominal")]["status"] == "infeasible":
-                            done[job] = {"gamma": None, "verified": False, "status": "infeasible", "lmi_dim": None,
-                                         "seconds": 0.0, "beta": beta, "message": "implied by the analysis "
-                                         "without Delta_E: adding Delta_E only enlarges the uncertainty set"}
-                            log.info("stage %s: infeasible, implied by iqc-m%s-nominal", name, m)
+                        if done[job.after]["status"] == "infeasible":
+                            done[job.name] = {"gamma": None, "verified": False, "status": "infeasible",
+                                              "lmi_dim": None, "seconds": 0.0,
+                                              "message": f"implied by {job.after}: adding Delta_E only enlarges "
+                                                         "the uncertainty set"}
+                            log.info("stage %s: infeasible, implied by %s", job.name, job.after)
                             pending.remove(job)
                             continue
-                    if job not in looked_up:
-                        looked_up[job] = self.cache.lookup(
-                            name, {**settings, "beta": beta if label == "error" else None},
-                            {"model": model_keys[m]}, retry=retry)
-                    key, art = looked_up[job]
+                    if job.name not in looked_up:
+                        looked_up[job.name] = self.cache.lookup(job.name, job.settings, job.inputs, retry=retry)
+                    key, art = looked_up[job.name]
                     if art is not None:
-                        done[job] = art.value
-                        self.entries[name] = art.entry()
+                        done[job.name] = art.value
+                        self.entries[job.name] = art.entry()
                         pending.remove(job)
                     elif children.free():
-                        log.info("stage %s: started", name)
-                        b = beta if label == "error" else None
-                        children.start((job, name, key, beta), lambda m=m, b=b: analyse(m, b))
+                        log.info("stage %s: started", job.name)
+                        keys[job.name] = key
+                        children.start(job.name, job.compute)
                         pending.remove(job)
-                for (job, name, key, beta), out, seconds in children.ended():
-                    done[job] = self._analysis_outcome(name, key, beta, out, seconds, timeout_s)
-        return {job: done[job] for job in jobs}
+                for name, out, seconds in children.ended():
+                    done[name] = self._analysis_outcome(name, keys[name], out, seconds, timeout_s)
+                    running = ", ".join(children.running) or "none"
+                    log.info("IQC stage: %d of %d done; running: %s", len(done), len(jobs), running)
+        return {job.name: done[job.name] for job in jobs}
 
-    def _analysis_outcome(self, name: str, key: str, beta: float | None, out, seconds: float,
-                          timeout_s: float | None) -> dict:
+    def _analysis_outcome(self, name: str, key: str, out, seconds: float, timeout_s: float | None) -> dict:
         """The entry of an analysis that ended (``out`` from :meth:`pipeline.study.child.Child.poll`) or
         ran out of ``timeout_s`` (``out`` None); stored unless it failed (a timeout marked ``time_limited``).
 
@@ -192,7 +223,7 @@ class Stages:
         if out is None:
             log.warning("IQC analysis stopped after the time limit iqc.timeout_s = %s s", timeout_s)
             value = {"gamma": None, "verified": False, "status": "timeout", "lmi_dim": None,
-                     "message": f"no result within iqc.timeout_s = {timeout_s} s", "seconds": seconds, "beta": beta,
+                     "message": f"no result within iqc.timeout_s = {timeout_s} s", "seconds": seconds,
                      "time_limit": timeout_s}
         else:
             value = out[1]
@@ -200,7 +231,7 @@ class Stages:
             art = self.cache.save(name, key, value, seconds=seconds, time_limited=out is None)
         except CacheWriteError as exc:
             raise StageError(f"{exc}; the result of {name}, not stored: status {value['status']}, gamma = "
-                             f"{value['gamma']}, verified = {value['verified']}") from exc
+                             f"{value['gamma']}, verified = {value.get('verified')}") from exc
         log.info("stage %s: done in %.1f s", name, seconds)
         self.entries[name] = art.entry()
         return value

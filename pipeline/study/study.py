@@ -9,8 +9,10 @@ interrupted run resumes from the last stored stage):
 ``selection`` (spread threshold L_v, greedy by MD discrepancy) -> ``cfnn-m<m>`` for each
 reduced size (eqs. (10)-(13), PCA beside) -> choice of m by Delta size -> ``error-m<m>`` (the
 Delta_E bound, eq. (14), agent and Monte Carlo at equal budget) and ``sandwich`` (the nonlinear
-system's own gain) -> ``iqc-m<m>-nominal`` / ``iqc-m<m>-error`` (gamma without / with Delta_E;
-``iqc.workers`` analyses at a time).
+system's own gain) -> the IQC stage: ``iqc-m<m>-nominal`` (gamma without Delta_E), ``iqc-m<m>-eom``
+and ``iqc-m<m>-iqc`` (with the eom and the iqc pair's bound, ``iqc.delta_e``), ``frozen-m<m>`` (the
+frozen-parameter lower bound beside them) and, with ``iqc.box_scales``, ``iqc-m<m>-nominal-box<s>`` and
+``frozen-m<m>-box<s>`` on the scaled SLTV boxes; ``iqc.workers`` jobs at a time.
 
 The study wires the steps of :mod:`pipeline` into those stages (:meth:`Study._run`, top to bottom
 in the paper's order); what a stage computes lives with its step, how stages are cached and run
@@ -33,13 +35,14 @@ import numpy as np
 from lftgym.errors import ConfigError
 from lftgym.linearize import linearize
 from lftgym.systems.small import SmallSystem
-from pipeline.coverage_data import CoverageData, coverage_summary, default_min_spread, select_runs, sltv_bounds
+from pipeline.coverage_data import (CoverageData, coverage_summary, default_min_spread, scale_bounds, select_runs,
+                                    sltv_bounds)
 from pipeline.error_gain import error_bounds, sandwich_gain, scheduling_limits
 from pipeline.study.cache import StageCache
 from pipeline.study.cases import Case, make_case, state_space_lft
 from pipeline.study.config import StudyConfig
-from pipeline.study.results import delta_e_bound
-from pipeline.study.stages import Stages
+from pipeline.study.results import bound, with_lower_bound
+from pipeline.study.stages import Analysis, Stages
 from pipeline.study.validation import validate
 
 log = logging.getLogger("lftgym.pipeline")
@@ -195,19 +198,50 @@ class Study:
                      ", ".join(f"{g} {v:.4g} ({disturbance['hinf_by_group_physical'][g]:.4g})"
                                for g, v in disturbance["hinf_by_group"].items()))
 
-        iqc_settings = {**case_key, **{k: v for k, v in asdict(cfg.iqc).items() if k not in ("ms", "workers")}}
         analysed = [m for m in chosen if cfg.iqc.ms is None or m in cfg.iqc.ms]
-        iqc = self.runner.run_analyses(
-            analysed, lambda m, beta: self._iqc(case, models[m], beta), settings=iqc_settings,
-            sizes={m: models[m]["lft"].size for m in analysed},
-            betas={m: delta_e_bound(errors[m]) for m in analysed},      # the larger of the agent and MC bounds
-            model_keys={m: models[m]["key"] for m in analysed}, workers=cfg.iqc.workers,
-            timeout_s=cfg.iqc.timeout_s, retry_timeouts=cfg.iqc.retry_timeouts)
-        res["iqc"] = {f"{m}-{label}": v for (m, label), v in iqc.items()}
+        res.update(self._analyses(case, analysed, models, errors))
         res["models"] = {m: {"delta_size": models[m]["lft"].size, "block_sizes": models[m]["lft"].block_sizes,
                              "bounds": models[m]["bounds"]} for m in chosen}
         res["stages"] = self.stages
         return res
+
+    def _analyses(self, case: Case, analysed: list[int], models: dict, errors: dict) -> dict:
+        """The IQC stage: for each m the analysis without Delta_E and with each bound of
+        ``iqc.delta_e``, the frozen lower bound beside them and, with ``iqc.box_scales``, both on
+        the scaled boxes; ``{"iqc": {"<m>-<label>": entry}, "box_curve": {m: [entry, ...]}}``
+        (:func:`pipeline.study.results.with_lower_bound`)."""
+        c = self.config.iqc
+        case_key = {"case": case.settings()}
+        schedule = ("ms", "workers", "timeout_s", "retry_timeouts", "delta_e", "box_scales", "frozen_points_per_axis")
+        analysis_key = {**case_key, **{k: v for k, v in asdict(c).items() if k not in schedule}}
+        frozen_key = {**case_key, "margin": c.margin, "banded_white": c.banded_white, "omega": c.omega,
+                      "poles": c.poles, "points_per_axis": c.frozen_points_per_axis}
+        scales = [1.0] + sorted({s for s in c.box_scales if s != 1.0}, reverse=True)
+        betas = {m: {s: bound(errors[m][s]) for s in c.delta_e} for m in analysed}
+        jobs = []
+        for m in analysed:
+            model, size, inputs = models[m], models[m]["lft"].size, {"model": models[m]["key"]}
+            for scale in scales:
+                tag, box = _box_tag(scale), scale_bounds(model["bounds"], scale)
+                jobs += [Analysis(f"iqc-m{m}-nominal{tag}", {**analysis_key, "beta": None, "box_scale": scale},
+                                  inputs, lambda m=m, box=box: self._iqc(case, models[m], box, None), size,
+                                  rank=0 if scale == 1.0 else 3),
+                         Analysis(f"frozen-m{m}{tag}", {**frozen_key, "box_scale": scale}, inputs,
+                                  lambda m=m, box=box: self._frozen(case, models[m], box), size, rank=2)]
+            jobs += [Analysis(f"iqc-m{m}-{s}", {**analysis_key, "beta": beta, "box_scale": 1.0}, inputs,
+                              lambda m=m, beta=beta: self._iqc(case, models[m], models[m]["bounds"], beta), size,
+                              rank=1, after=f"iqc-m{m}-nominal") for s, beta in betas[m].items()]
+        done = self.runner.run_analyses(jobs, workers=c.workers, timeout_s=c.timeout_s,
+                                        retry_timeouts=c.retry_timeouts)
+        iqc = {}
+        for m in analysed:
+            for label, beta in [("nominal", None), *betas[m].items()]:
+                iqc[f"{m}-{label}"] = with_lower_bound(done[f"iqc-m{m}-{label}"], done[f"frozen-m{m}"],
+                                                       delta_e=None if beta is None else label, beta=beta, box_scale=1.0)
+        curve = {m: [with_lower_bound(done[f"iqc-m{m}-nominal{_box_tag(s)}"], done[f"frozen-m{m}{_box_tag(s)}"],
+                                      delta_e=None, beta=None, box_scale=s) for s in sorted(scales)]
+                 for m in analysed} if c.box_scales else {}
+        return {"iqc": iqc, "box_curve": curve}
 
     # ------------------------------------------------------------------ the stages' settings to their steps
     @staticmethod
@@ -295,16 +329,30 @@ class Study:
         return sandwich_gain(case.gain_env(c), agent=c.agent, budget=c.sandwich_budget, seed=c.seed,
                              seed_model=case.seed_model() if c.model_seed else None, dt=case.dt)
 
-    def _iqc(self, case: Case, model: dict, beta: float | None) -> dict:
-        """One analysis of the closed loop of ``model`` (:func:`pipeline.iqc.closed_loop.analyze_closed_loop`;
-        run in a child process by :meth:`pipeline.study.stages.Stages.run_analyses`)."""
+    def _iqc(self, case: Case, model: dict, bounds: dict, beta: float | None) -> dict:
+        """One analysis of the closed loop of ``model`` over the SLTV ``bounds``
+        (:func:`pipeline.iqc.closed_loop.analyze_closed_loop`; run in a child process by
+        :meth:`pipeline.study.stages.Stages.run_analyses`)."""
         from pipeline.iqc.closed_loop import analyze_closed_loop
         c = self.config.iqc
-        return analyze_closed_loop(case.closed_loop(model["lft"]), model["bounds"], beta,
+        return analyze_closed_loop(case.closed_loop(model["lft"]), bounds, beta,
                                    white_channels=case.white_channels if c.banded_white else (),
                                    rate_bounds=c.rate_bounds, basis_length=c.basis_length, pole=c.pole,
                                    nonlinear_error=c.nonlinear_error, omega=c.omega, poles=c.poles, solver=c.solver,
                                    method=c.method, grid=c.grid, max_rounds=c.max_rounds, eps=c.eps)
+
+    def _frozen(self, case: Case, model: dict, bounds: dict) -> dict:
+        """The frozen lower bound over the box of ``bounds`` (:func:`pipeline.iqc.closed_loop.frozen_closed_loop`)."""
+        from pipeline.iqc.closed_loop import frozen_closed_loop
+        c = self.config.iqc
+        return frozen_closed_loop(case.closed_loop(model["lft"]), bounds,
+                                  white_channels=case.white_channels if c.banded_white else (), omega=c.omega,
+                                  poles=c.poles, points_per_axis=c.frozen_points_per_axis)
+
+
+def _box_tag(scale: float) -> str:
+    """The stage-name suffix of an SLTV box scaled by ``scale`` ("" for the data's box)."""
+    return "" if scale == 1.0 else f"-box{scale:g}"
 
 
 def _scheduling(of_z: Callable[[np.ndarray], np.ndarray]):

@@ -77,6 +77,9 @@ RULES: dict[str, dict[str, Any]] = {
     "iqc.omega": {"low": 0.0, "high": math.pi, "open_low": True},
     "iqc.poles": {"low": -1.0, "high": 1.0, "open_low": True, "open_high": True},
     "iqc.margin": {"low": 0.0},
+    "iqc.delta_e": {"choices": ("eom", "iqc")},
+    "iqc.frozen_points_per_axis": {"low": 2},
+    "iqc.box_scales": {"low": 0.0, "high": 1.0, "open_low": True},
 }
 
 
@@ -127,6 +130,12 @@ def validate(config: StudyConfig) -> None:
     if "iqc" not in eg.pairs or len(set(eg.pairs)) != len(eg.pairs):
         raise ConfigError(f"error_gain.pairs must be ['iqc'] or ['iqc', 'eom'] (the IQC analysis uses the "
                           f"iqc pair's bound), got {eg.pairs!r}")
+    missing = [s for s in config.iqc.delta_e if s not in eg.pairs]
+    if missing or len(set(config.iqc.delta_e)) != len(config.iqc.delta_e):
+        raise ConfigError(f"iqc.delta_e {config.iqc.delta_e!r} must name distinct error pairs of error_gain.pairs "
+                          f"{eg.pairs!r} (the Delta_E bounds Table III is analysed with)")
+    if len(set(config.iqc.box_scales)) != len(config.iqc.box_scales):
+        raise ConfigError(f"iqc.box_scales {config.iqc.box_scales} must be distinct")
     if len(set(config.iqc.poles)) != len(config.iqc.poles):
         raise ConfigError(f"iqc.poles {config.iqc.poles} must be distinct (the basis of the banded white "
                           "noise multipliers)")
