@@ -58,8 +58,8 @@ def test_a_rotated_flight_has_the_same_relative_states_and_scheduling_data(fligh
     np.testing.assert_allclose(b.x_bar[..., 8] - a.x_bar[..., 8], ANGLE, atol=1e-6)
     assert np.abs(b.x_bar[..., 9:11] - a.x_bar[..., 9:11]).max() > 100.0
     rel_a, rel_b = relative_state(a.x_bar, a.tracking_error), relative_state(b.x_bar, b.tracking_error)
-    # rounding only: the loop is stable and the positions (up to ~300 m) enter through rotations, so
-    # differences of 1e-12 relative stay far below 1e-8
+    # rounding only: the loop is stable and the positions (10 s at 25 m/s: a few hundred metres) enter
+    # through rotations, so differences of 1e-12 relative stay far below 1e-8
     np.testing.assert_allclose(rel_b, rel_a, rtol=0, atol=1e-8)
     np.testing.assert_allclose(b.u_bar, a.u_bar, rtol=0, atol=1e-8)
     np.testing.assert_allclose(rel_b[..., SCHEDULING], rel_a[..., SCHEDULING], rtol=0, atol=1e-10)
@@ -104,3 +104,16 @@ def test_coverage_samples_are_relative_to_the_path():
     np.testing.assert_allclose(samples["psi_ref"], heading[0], atol=1e-12)
     w2 = H.width[:9] ** 2
     assert values[0] == pytest.approx(np.sum(rel[0, :, :9] ** 2 / w2), rel=1e-10)
+
+
+def test_on_the_error_envs_straight_reference_the_relative_state_is_x_bar():
+    """The UAS pairs fly a straight reference at heading 0 and the trim FPA (lftgym.envs.uas_pair), where
+    the relative state is the deviation itself: their validity test on x_bar is H's test as it is."""
+    loop = ClosedLoop(turbulence="moderate")
+    turbulence, sensor = physical_disturbance(np.random.default_rng(7), (2, STEPS), loop.dt)
+    wind = np.array([[1.0, -2.0, 0.2], [-2.5, 0.5, 0.0]])
+    _, seg = loop.advance(loop.initial_state(2), steps=STEPS, fpa=loop.trim.flight_path_angle, heading=0.0,
+                          steady_wind=wind, turbulence_noise=turbulence, sensor_noise=sensor)
+    assert np.abs(seg.x_bar[..., 8]).max() > 0.01 and np.abs(seg.x_bar[..., 9:12]).max() > 0.1
+    # the reference position (trapezoidal sums of the trim ground velocity) against t f(x_trim): rounding only
+    np.testing.assert_allclose(relative_state(seg.x_bar, seg.tracking_error), seg.x_bar, rtol=0, atol=1e-9)

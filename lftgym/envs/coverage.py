@@ -28,8 +28,9 @@ def coverage_bounds(envelope, trim) -> dict[str, tuple[float, float]]:
     steady climb or descent at the trim angle of attack, ``theta = alpha + gamma``). The turn
     rate: that of a steady coordinated turn at the smaller of H's two bank-angle bounds,
     ``psi_dot = g tan(phi) / V``. So the steady parts of a manoeuvre stay inside H's pitch and
-    bank ranges; their transients, and the heading a run reaches, are left to the search
-    (samples outside H do not count in the spread).
+    bank ranges; their transients, and the heading relative to the path (the lag of a turn, the
+    crab angle in a cross wind), are left to the search (samples outside H do not count in the
+    spread).
 
     Parameters
     ----------

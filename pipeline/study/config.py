@@ -86,8 +86,9 @@ class CoverageConfig:
     None: every run of the search (the L_v rule then does the rejecting, as in Section VI-2)."""
     n_segments: int = 10
     segment_steps: int = 100
-    """Segments of a run and samples per segment (UAS: 10 x 100 x 0.02 s = 20 s, long enough to
-    turn through H's heading range at the searched turn rate, ``lftgym.envs.coverage``)."""
+    """Segments of a run and samples per segment (UAS: 10 x 100 x 0.02 s = 20 s: time for turns,
+    climbs and their transients at the searched turn rate and FPA, ``lftgym.envs.coverage``; H
+    bounds the heading relative to the path, so a run may turn as far as it likes)."""
     L_v: float | None = None
     """Spread threshold: runs with V_i < L_v are rejected. None: ``L_v_fraction^2 * V_H``, with
     V_H the spread of a full-length run uniform over H
