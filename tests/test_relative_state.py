@@ -11,6 +11,9 @@ from lftgym.errors import ShapeError
 from lftgym.systems.uas.closed_loop import ClosedLoop, physical_disturbance
 from lftgym.systems.uas.envelope import default_envelope, flight_variables
 from lftgym.systems.uas.reference import control_point_values, relative_state
+from pipeline.coverage_data import sltv_bounds
+from pipeline.study.cases import UASCase
+from pipeline.study.config import load_config
 
 ANGLE = 2.1                              # rad: the rotation of the second flight about the vertical
 STEPS = 500                              # 10 s at dt = 0.02
@@ -117,3 +120,20 @@ def test_on_the_error_envs_straight_reference_the_relative_state_is_x_bar():
     assert np.abs(seg.x_bar[..., 8]).max() > 0.01 and np.abs(seg.x_bar[..., 9:12]).max() > 0.1
     # the reference position (trapezoidal sums of the trim ground velocity) against t f(x_trim): rounding only
     np.testing.assert_allclose(relative_state(seg.x_bar, seg.tracking_error), seg.x_bar, rtol=0, atol=1e-9)
+
+
+def test_the_studys_coverage_database_and_its_sltv_data_hold_the_relative_heading():
+    """The UAS coverage database (pipeline.study.cases.UASCase.coverage) stores the relative heading with
+    psi_ref beside it: runs that turn further than H's heading range keep psi, and the SLTV range taken
+    from it, inside H's psi bound, where the absolute heading psi + psi_ref leaves it."""
+    config = load_config(overrides={"coverage": {"agent": "monte-carlo", "budget": 4, "database": 4,
+                                                 "n_segments": 4, "segment_steps": 100}})
+    cov = UASCase(config).coverage(config.coverage)
+    psi = np.concatenate([run[:, 8] for run in cov.runs])
+    absolute = psi + np.concatenate(cov.psi_ref)
+    lo, hi = default_envelope().bounds()["psi"]              # the trim heading is 0: deviation = absolute
+    sltv = sltv_bounds(cov, lambda z: z[..., [8]], ["psi"], 0.0)["psi"]["range"]
+    # the data's range and the operating point (psi_bar = 0), as sltv_bounds takes it
+    assert sltv == pytest.approx([min(psi.min(), 0.0), max(psi.max(), 0.0)], abs=1e-12)
+    assert lo <= sltv[0] and sltv[1] <= hi
+    assert absolute.min() < lo or absolute.max() > hi          # the runs turned out of H's heading range
