@@ -103,7 +103,11 @@ def test_every_gamma_has_its_setting_and_lower_bound_and_the_box_curve(quick_run
         curve = results["box_curve"][m]
         assert [e["box_scale"] for e in curve] == [0.5, 1.0]
         assert curve[1]["gamma"] == entries["nominal"]["gamma"]               # scale 1: Table III's analysis
-        assert results["stages"][f"iqc-m{m}-nominal-box0.5"]["seconds"] > 0
+        if results["models"][m]["block_sizes"]:
+            assert results["stages"][f"iqc-m{m}-nominal-box0.5"]["seconds"] > 0
+        else:                       # m = 0: no parameters, so every box is the data's, analysed once
+            assert f"iqc-m{m}-nominal-box0.5" not in results["stages"] and curve[0]["gamma"] == curve[1]["gamma"]
+    assert any(not results["models"][m]["block_sizes"] for m in results["box_curve"])
     assert (out / "box_curve.png").stat().st_size > 0
 
 

@@ -221,7 +221,7 @@ class Study:
         jobs = []
         for m in analysed:
             model, size, inputs = models[m], models[m]["lft"].size, {"model": models[m]["key"]}
-            for scale in scales:
+            for scale in scales if model["bounds"] else [1.0]:       # m = 0: no parameters, one box
                 tag, box = _box_tag(scale), scale_bounds(model["bounds"], scale)
                 jobs += [Analysis(f"iqc-m{m}-nominal{tag}", {**analysis_key, "beta": None, "box_scale": scale},
                                   inputs, lambda m=m, box=box: self._iqc(case, models[m], box, None), size,
@@ -238,7 +238,9 @@ class Study:
             for label, beta in [("nominal", None), *betas[m].items()]:
                 iqc[f"{m}-{label}"] = with_lower_bound(done[f"iqc-m{m}-{label}"], done[f"frozen-m{m}"],
                                                        delta_e=None if beta is None else label, beta=beta, box_scale=1.0)
-        curve = {m: [with_lower_bound(done[f"iqc-m{m}-nominal{_box_tag(s)}"], done[f"frozen-m{m}{_box_tag(s)}"],
+        def tag(m: int, scale: float) -> str:          # m = 0's one box stands for every scale
+            return _box_tag(scale) if models[m]["bounds"] else ""
+        curve = {m: [with_lower_bound(done[f"iqc-m{m}-nominal{tag(m, s)}"], done[f"frozen-m{m}{tag(m, s)}"],
                                       delta_e=None, beta=None, box_scale=s) for s in sorted(scales)]
                  for m in analysed} if c.box_scales else {}
         return {"iqc": iqc, "box_curve": curve}
