@@ -132,6 +132,11 @@ def test_second_run_is_served_from_the_cache(quick_run, tmp_path):
     assert all(s["from_cache"] for s in again["stages"].values())
     assert again["stages"].keys() == results["stages"].keys()
     assert again["iqc"]["2-iqc"]["gamma"] == results["iqc"]["2-iqc"]["gamma"]
+    # the IQC stage's jobs: every iqc- and frozen- stage, all computed in the first run, none in the second
+    jobs = [k for k in results["stages"] if k.startswith(("iqc-", "frozen-"))]
+    assert results["iqc_stage"]["jobs"] == results["iqc_stage"]["computed"] == len(jobs) > 0
+    assert again["iqc_stage"]["jobs"] == len(jobs) and again["iqc_stage"]["computed"] == 0
+    assert f"The IQC stage: {len(jobs)} jobs" in (out / "report.md").read_text()
 
 
 def test_corrupt_stage_is_recomputed(quick_run, tmp_path, caplog):

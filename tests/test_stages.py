@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 
 import pytest
 
@@ -37,8 +38,9 @@ def test_largest_first_after_waits_and_infeasible_is_implied(tmp_path, caplog):
     assert "big-eom" not in stages.entries                  # not run, not stored
     assert done["small-eom"]["gamma"] == 1.0 and stages.entries["small-eom"]["from_cache"] is False
     progress = [r.getMessage() for r in caplog.records if r.getMessage().startswith("IQC stage:")]
-    assert progress[0] == "IQC stage: 1 of 5 done; running: none"
-    assert progress[-1] == "IQC stage: 5 of 5 done; running: none"
+    assert re.fullmatch(r"IQC stage: 1 of 5 done after \d+\.\d s; running: none", progress[0])
+    assert re.fullmatch(r"IQC stage: 5 of 5 done after \d+\.\d s; running: none", progress[-2])
+    assert re.fullmatch(r"IQC stage: 5 jobs \(4 computed\) in \d+\.\d s of wall time, 1 at a time", progress[-1])
     os.remove(marker)
     again = Stages(StageCache(tmp_path / "cache")).run_analyses(jobs, workers=2, timeout_s=None, retry_timeouts=True)
     assert again == done and not marker.exists()           # every job read back (or implied) from the cache

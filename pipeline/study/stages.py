@@ -13,6 +13,7 @@ computation).
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -152,7 +153,8 @@ class Stages:
         ``time_limited``, and run again by the next run unless ``iqc.retry_timeouts`` is false and
         its limit was not raised since. Neither ``timeout_s`` nor ``retry_timeouts`` is part of a
         key: a finished analysis does not depend on them. A progress line follows every job that
-        ends (how many of all are done, which are running).
+        ends (how many of all are done, the stage's wall time so far, which are running), and one
+        the stage's end (jobs, how many computed, wall time).
         """
         names = {job.name for job in jobs}
         unknown = sorted({job.after for job in jobs if job.after is not None} - names)
@@ -173,6 +175,7 @@ class Stages:
         keys: dict[str, str] = {}
         looked_up: dict[str, tuple] = {}               # name -> (key, artefact or None), once each
         pending = sorted(jobs, key=lambda job: (-job.size, job.rank))
+        start = time.perf_counter()
         with Children(workers, timeout_s) as children:
             while pending or children:
                 for job in list(pending):
@@ -202,7 +205,10 @@ class Stages:
                 for name, out, seconds in children.ended():
                     done[name] = self._analysis_outcome(name, keys[name], out, seconds, timeout_s)
                     running = ", ".join(children.running) or "none"
-                    log.info("IQC stage: %d of %d done; running: %s", len(done), len(jobs), running)
+                    log.info("IQC stage: %d of %d done after %.1f s; running: %s", len(done), len(jobs),
+                             time.perf_counter() - start, running)
+        log.info("IQC stage: %d jobs (%d computed) in %.1f s of wall time, %d at a time", len(jobs), len(keys),
+                 time.perf_counter() - start, workers)
         return {job.name: done[job.name] for job in jobs}
 
     def _analysis_outcome(self, name: str, key: str, out, seconds: float, timeout_s: float | None) -> dict:

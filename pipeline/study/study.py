@@ -25,6 +25,7 @@ reports the original times. A log of what ran is written to ``<out>/study.log``.
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -208,8 +209,9 @@ class Study:
     def _analyses(self, case: Case, analysed: list[int], models: dict, errors: dict) -> dict:
         """The IQC stage: for each m the analysis without Delta_E and with each bound of
         ``iqc.delta_e``, the frozen lower bound beside them and, with ``iqc.box_scales``, both on
-        the scaled boxes; ``{"iqc": {"<m>-<label>": entry}, "box_curve": {m: [entry, ...]}}``
-        (:func:`pipeline.study.results.with_lower_bound`)."""
+        the scaled boxes; ``{"iqc": {"<m>-<label>": entry}, "box_curve": {m: [entry, ...]}, "iqc_stage":
+        {"seconds", "jobs", "computed", "workers"}}`` (:func:`pipeline.study.results.with_lower_bound`; the
+        stage's wall time in this run)."""
         c = self.config.iqc
         case_key = {"case": case.settings()}
         schedule = ("ms", "workers", "timeout_s", "retry_timeouts", "delta_e", "box_scales", "frozen_points_per_axis")
@@ -231,8 +233,12 @@ class Study:
             jobs += [Analysis(f"iqc-m{m}-{s}", {**analysis_key, "beta": beta, "box_scale": 1.0}, inputs,
                               lambda m=m, beta=beta: self._iqc(case, models[m], models[m]["bounds"], beta), size,
                               rank=1, after=f"iqc-m{m}-nominal") for s, beta in betas[m].items()]
+        start = time.perf_counter()
         done = self.runner.run_analyses(jobs, workers=c.workers, timeout_s=c.timeout_s,
                                         retry_timeouts=c.retry_timeouts)
+        stage = {"seconds": time.perf_counter() - start, "jobs": len(jobs), "workers": c.workers,
+                 "computed": sum(not self.runner.entries[j.name]["from_cache"] for j in jobs
+                                 if j.name in self.runner.entries)}
         iqc = {}
         for m in analysed:
             for label, beta in [("nominal", None), *betas[m].items()]:
@@ -243,7 +249,7 @@ class Study:
         curve = {m: [with_lower_bound(done[f"iqc-m{m}-nominal{tag(m, s)}"], done[f"frozen-m{m}{tag(m, s)}"],
                                       delta_e=None, beta=None, box_scale=s) for s in sorted(scales)]
                  for m in analysed} if c.box_scales else {}
-        return {"iqc": iqc, "box_curve": curve}
+        return {"iqc": iqc, "box_curve": curve, "iqc_stage": stage}
 
     # ------------------------------------------------------------------ the stages' settings to their steps
     @staticmethod

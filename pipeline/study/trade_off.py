@@ -51,8 +51,18 @@ def table_iii(res: dict) -> list[str]:
             L.append(f"| {m} | {res['models'][m]['delta_size']} | {SETTING_TEXT[label]} | {sig4(e.get('beta'))} "
                      f"| {bound_text(e)} | {sig4(e.get('ratio'))} | {e['status']} | {sig4(e['lmi_dim'])} "
                      f"| {seconds} |")
-    L += [""] + _lower_bound_lines(res) + _notes(res)
+    L += [""] + _stage_line(res) + _lower_bound_lines(res) + _notes(res)
     return L
+
+
+def _stage_line(res: dict) -> list[str]:
+    """The IQC stage's wall time in this run (its jobs: the analyses and the frozen bounds)."""
+    stage = res.get("iqc_stage")
+    if not stage:
+        return []
+    return [f"The IQC stage: {stage['jobs']} jobs (analyses and frozen bounds, with iqc.box_scales those of the "
+            f"scaled boxes), {stage['computed']} computed in this run and the others read from the cache or implied, "
+            f"{stage['workers']} at a time: {stage['seconds']:.1f} s of wall time.", ""]
 
 
 def _lower_bound_lines(res: dict) -> list[str]:
