@@ -266,3 +266,18 @@ def test_uas_error_env_segments_and_channels():
     np.testing.assert_allclose(env.signals.upper, env.pair.edge / np.sqrt(18))
     with pytest.raises(ConfigError, match="not channels of the UAS disturbance"):
         case.gain_env(load_config(overrides={"error_gain": {"signals": ["gust"]}}).error_gain)
+
+
+def test_a_frozen_grid_too_large_for_a_model_is_refused_before_the_iqc_stage(quick_run, tmp_path, monkeypatch):
+    config, out, _ = quick_run
+    copy = tmp_path / "grid"
+    shutil.copytree(out, copy)
+
+    def no_job(self, jobs, **kwargs):
+        raise AssertionError("an IQC job was scheduled")
+
+    monkeypatch.setattr("pipeline.study.stages.Stages.run_analyses", no_job)
+    changed = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "frozen_points_per_axis": 4097}})
+    # every chosen m of two masses but m = 0 has at least one parameter: 4097^1 > 4096 points
+    with pytest.raises(ConfigError, match=r"iqc.frozen_points_per_axis = 4097 makes a frozen grid of 4097\^1 = 4097"):
+        Study(changed, copy, small=two_masses()).run()

@@ -43,6 +43,8 @@ SCREEN_GRID = 200
 """Uniform frequencies of the sweeps that screen every candidate point (plus the points clustered
 at the poles); the value reported is the worst point's with the full sweeps (4000 frequencies for
 the H-inf norm, 2000 for :func:`band_rms`)."""
+MAX_POINTS = 4096
+"""Largest grid (and number of corners) :func:`frozen_bound` evaluates by default."""
 
 
 @dataclass(frozen=True)
@@ -243,8 +245,8 @@ def _pattern_search(ev: _Evaluator, lo, hi, start, value, step: float, min_step:
 
 
 def frozen_bound(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performance: L2Gain | None = None,
-                 *, signals: Sequence[BandedWhite] = (), points_per_axis: int = 3, max_points: int = 4096, local_search: bool = True,
-                 max_local_evaluations: int = 200, screen_grid: int = SCREEN_GRID) -> FrozenBound:
+                 *, signals: Sequence[BandedWhite] = (), points_per_axis: int = 3, max_points: int = MAX_POINTS,
+                 local_search: bool = True, max_local_evaluations: int = 200, screen_grid: int = SCREEN_GRID) -> FrozenBound:
     """The worst frozen-parameter H-inf norm of ``lft`` over the box of its SLTV descriptions.
 
     Parameters

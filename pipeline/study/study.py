@@ -212,7 +212,14 @@ class Study:
         the scaled boxes; ``{"iqc": {"<m>-<label>": entry}, "box_curve": {m: [entry, ...]}, "iqc_stage":
         {"seconds", "jobs", "computed", "workers"}}`` (:func:`pipeline.study.results.with_lower_bound`; the
         stage's wall time in this run)."""
+        from pipeline.iqc.frozen import MAX_POINTS
         c = self.config.iqc
+        for m in analysed:          # before any analysis starts: the frozen grid of each m must fit
+            n, p = len(models[m]["bounds"]), c.frozen_points_per_axis
+            if max(p, 2) ** n > MAX_POINTS:
+                raise ConfigError(f"iqc.frozen_points_per_axis = {p} makes a frozen grid of {p}^{n} = {p ** n} points "
+                                  f"over m = {m}'s {n} parameters, above the {MAX_POINTS} pipeline.iqc.frozen "
+                                  "evaluates; lower it (3: the ends and the centre of each range)")
         case_key = {"case": case.settings()}
         schedule = ("ms", "workers", "timeout_s", "retry_timeouts", "delta_e", "box_scales", "frozen_points_per_axis")
         analysis_key = {**case_key, **{k: v for k, v in asdict(c).items() if k not in schedule}}
