@@ -62,3 +62,23 @@ def academic() -> SmallSystem:
                              output_names=("y",), name="academic")
     envelope = Envelope({"x1": (-1.0, 1.0), "x2": (-1.0, 1.0), "u": (-1.0, 1.0)})
     return SmallSystem(system, envelope, np.zeros(2), np.zeros(1))
+
+
+def saturated(*, damping: float = 0.2, stiffness: float = 1.0, cubic: float = 0.5, gain: float = 1.0,
+              limit: float = 1.0) -> SmallSystem:
+    """Oscillator driven through an actuator that saturates: ``q'' = -c q' - k q - a q^3 + b sat(u)``.
+
+    ``sat(u) = clip(u, -limit, limit)``. Its linearisation at rest is blind to both the saturation
+    and the cubic spring, so the error against it appears only for inputs beyond ``limit`` or large
+    excursions. A black box for the falsifiers that need an adjoint (``lftgym.envs.family`` hides
+    the complex-step adjoint of its pair: a kink is not differentiable).
+    """
+
+    def f(x, u):
+        q, rate = x[..., 0], x[..., 1]
+        force = gain * np.clip(u[..., 0], -limit, limit)
+        return np.stack([rate, -damping * rate - stiffness * q - cubic * q**3 + force], axis=-1)
+
+    system = NonlinearSystem(f=f, state_names=("q", "rate"), input_names=("force",), name="saturated")
+    envelope = Envelope({"q": (-2.0, 2.0), "rate": (-3.0, 3.0), "force": (-2.0, 2.0)})
+    return SmallSystem(system, envelope, np.zeros(2), np.zeros(1))
