@@ -1,12 +1,14 @@
 """Search agents that drive the lftgym falsification environments.
 
-``agents.make(name, **settings)`` builds an agent; ``agent.run(env, budget, seed)`` returns a
+``agents.make(name, **settings)`` builds an agent (``name`` may carry settings:
+``"policy:path=runs/lti"``, :func:`parse_spec`); ``agent.run(env, budget, seed)`` returns a
 :class:`~agents.base.FalsificationResult`. Agents import their heavy dependencies (Optuna,
 stable-baselines3) only when they are made.
 """
 
 from __future__ import annotations
 
+import ast
 import inspect
 from importlib import import_module
 
@@ -28,9 +30,50 @@ _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "power": ("agents.power", "PowerIteration", {}),
     "gradient": ("agents.gradient", "GradientAscent", {}),
     "seeded": ("agents.seeding", "Seeded", {}),
+    "policy": ("agents.policy", "PolicyAgent", {}),
+    "policy+power": ("agents.policy", "RefinedPolicy", {"refine": "power"}),
+    "policy+gradient": ("agents.policy", "RefinedPolicy", {"refine": "gradient"}),
+    "policy+cmaes": ("agents.policy", "RefinedPolicy", {"refine": "cmaes"}),
 }
 
 NAMES: tuple[str, ...] = tuple(_REGISTRY)
+
+
+def parse_spec(spec: str) -> tuple[str, dict]:
+    """``"name"`` or ``"name:key=value,key=value"`` (values as Python literals, else strings)
+    -> ``(name, settings)``.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown agent name or an item that does not read ``key=value``.
+    """
+    if not isinstance(spec, str):
+        raise ConfigError(f"an agent spec must be a string such as 'cmaes' or 'policy:path=DIR', got {spec!r}")
+    name, _, rest = spec.partition(":")
+    settings = {}
+    for item in filter(None, rest.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ConfigError(f"agent setting {item!r} in {spec!r} must read key=value")
+        try:
+            settings[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            settings[key] = value
+    if name not in _REGISTRY:
+        raise ConfigError(f"unknown agent {name!r}; known agents: {', '.join(NAMES)}")
+    return name, settings
+
+
+def check_spec(spec: str, key: str = "agent") -> str:
+    """``spec`` if it names an agent that can be made with its settings, else a ConfigError
+    naming ``key`` (for settings files: ``check_spec(config.error_gain.agent, "error_gain.agent")``;
+    a saved policy's folder is read here, so a wrong path is refused before anything runs)."""
+    try:
+        make(spec)
+    except ConfigError as exc:
+        raise ConfigError(f"{key}: {exc}") from None
+    return spec
 
 
 def make(name: str, **settings) -> Agent:
@@ -39,11 +82,14 @@ def make(name: str, **settings) -> Agent:
     Parameters
     ----------
     name : str
-        One of :data:`NAMES`: ``monte-carlo``, ``quasi-random``, ``cmaes``, ``optuna-cmaes``
-        (Optuna's own CmaEsSampler, the reference for ``cmaes``), ``staliro-sa``,
-        ``staliro-ce``, ``ppo``, ``sac``, ``td3``; with the optional extra ``psytaliro``:
-        ``psy-uniform``, ``psy-annealing``; on envs with exact gradients: ``power``,
-        ``gradient``; and ``seeded`` (any agent started from a model's worst case).
+        One of :data:`NAMES`, optionally with settings (``"name:key=value,..."``,
+        :func:`parse_spec`; ``settings`` override them): ``monte-carlo``, ``quasi-random``,
+        ``cmaes``, ``optuna-cmaes`` (Optuna's own CmaEsSampler, the reference for ``cmaes``),
+        ``staliro-sa``, ``staliro-ce``, ``ppo``, ``sac``, ``td3``; with the optional extra
+        ``psytaliro``: ``psy-uniform``, ``psy-annealing``; on envs with exact gradients:
+        ``power``, ``gradient``; ``seeded`` (any agent started from a model's worst case);
+        ``policy`` (a saved policy, ``path=DIR`` of ``lftgym train``) and ``policy+power``,
+        ``policy+gradient``, ``policy+cmaes`` (its proposal refined by a local method).
     **settings
         Keyword arguments of the agent's constructor.
 
@@ -53,6 +99,9 @@ def make(name: str, **settings) -> Agent:
         For an unknown agent or setting, or a setting that its constructor refuses (a wrong type
         inside the constructor included): one line naming the agent and the setting.
     """
+    if isinstance(name, str) and ":" in name:
+        name, parsed = parse_spec(name)
+        settings = {**parsed, **settings}
     if name not in _REGISTRY:
         raise ConfigError(f"unknown agent {name!r}; known agents: {', '.join(NAMES)}")
     module, cls_name, fixed = _REGISTRY[name]
@@ -77,4 +126,4 @@ def make(name: str, **settings) -> Agent:
 
 
 __all__ = ["Agent", "BudgetExceeded", "CountingEvaluator", "Evaluation", "FalsificationResult",
-           "NAMES", "make"]
+           "NAMES", "check_spec", "make", "parse_spec"]

@@ -36,7 +36,6 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import ast
 import csv
 import json
 import time
@@ -44,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents import NAMES, make
+from agents import make, parse_spec
 from agents._cli import ArgumentParser, run_cli
 from agents.benchmark_runs import Progress, RunStore, run_key
 from agents.problems import PROBLEMS, problem
@@ -55,16 +54,24 @@ DEFAULT_AGENTS = ("monte-carlo", "quasi-random", "cmaes", "staliro-sa", "staliro
                   "psy-uniform", "psy-annealing", "power", "gradient", "seeded:agent=cmaes")
 STALIRO = ("staliro-sa", "staliro-ce")
 #: agents that need the env's exact gradients (lftgym.envs.gradients); rows skipped elsewhere
-GRADIENT_AGENTS = ("power", "gradient")
+GRADIENT_AGENTS = ("power", "gradient", "policy+power", "policy+gradient")
+#: saved policies (``path=DIR``), run where the env gives the observations they were trained on
+POLICY_AGENTS = ("policy", "policy+power", "policy+gradient", "policy+cmaes")
 
 
 def agent_unsupported(prob, env, agent_name: str, settings: dict) -> str | None:
-    """Why the agent cannot run on this problem (no adjoint, no seeding model), or None."""
+    """Why the agent cannot run on this problem (no adjoint, no seeding model, a policy trained
+    on other observations), or None."""
     from lftgym.envs.gradients import check_gradients
 
     inner = settings.get("agent", "cmaes") if agent_name == "seeded" else agent_name
     if agent_name == "seeded" and "model" not in settings and prob.seed_model is None:
         return "the problem has no seeding model"
+    if agent_name in POLICY_AGENTS:
+        try:
+            make(agent_name, **settings).observed(env)
+        except ConfigError as exc:
+            return str(exc)
     if inner in GRADIENT_AGENTS:
         try:
             check_gradients(env)
@@ -73,21 +80,8 @@ def agent_unsupported(prob, env, agent_name: str, settings: dict) -> str | None:
     return None
 
 
-def parse_agent(spec: str) -> tuple[str, dict]:
-    """``"name"`` or ``"name:key=value,key=value"`` (values as Python literals) -> (name, settings)."""
-    name, _, rest = spec.partition(":")
-    settings = {}
-    for item in filter(None, rest.split(",")):
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise ConfigError(f"agent setting {item!r} in {spec!r} must read key=value")
-        try:
-            settings[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            settings[key] = value
-    if name not in NAMES:
-        raise ConfigError(f"unknown agent {name!r}; known agents: {', '.join(NAMES)}")
-    return name, settings
+#: ``"name"`` or ``"name:key=value,key=value"`` (values as Python literals) -> (name, settings)
+parse_agent = parse_spec
 
 
 def sims_to(curve: np.ndarray, level: float) -> int | None:

@@ -26,10 +26,8 @@ from dataclasses import dataclass
 from importlib import import_module
 
 import numpy as np
-from scipy.linalg import block_diag
 
 from lftgym.errors import ConfigError
-from lftgym.statespace import zoh
 
 PROBLEMS = ("lti-8", "lti-20", "lti-40", "pendulum", "duffing", "uas", "uas-gain", "coverage")
 
@@ -55,13 +53,14 @@ class Problem:
 
 
 def _modes(freqs, damping, rng, n_in: int, n_out: int, dt: float):
-    """A discrete (A, B, C, D) with second-order modes ``s^2 + 2 z w s + w^2`` (ZOH at ``dt``)."""
-    A = block_diag(*(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) for w, z in zip(freqs, damping)))
-    n = A.shape[0]
+    """A discrete (A, B, C, D) with second-order modes ``s^2 + 2 z w s + w^2`` (ZOH at ``dt``),
+    B and C standard normal from ``rng``."""
+    from lftgym.envs.family import modal_system
+
+    n = 2 * len(freqs)
     B = rng.standard_normal((n, n_in))
     C = rng.standard_normal((n_out, n))
-    Ad, Bd = zoh(A, B, dt)
-    return Ad, Bd, C, np.zeros((n_out, n_in))
+    return modal_system(freqs, damping, B, C, dt)
 
 
 def lti_pair(seed: int = 0, *, dt: float = 0.1):

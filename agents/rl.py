@@ -214,50 +214,57 @@ class RLAgent(Agent):
         self._rollouts(env, evaluator, seed)
         result.extras.update(train_episodes=n_train, rollouts=result.n_search_simulations)
 
-    def _act(self, obs: np.ndarray, deterministic: bool, rng: np.random.Generator) -> np.ndarray:
-        action, _ = self.model_.predict(obs, deterministic=deterministic)
-        if self.algo == "td3" and not deterministic and self.rollout_noise > 0:
-            action = np.clip(action + self.rollout_noise * rng.standard_normal(np.shape(action)),
-                             -1.0, 1.0).astype(np.float32)
-        return action
-
     def _rollouts(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
-        """Spend the rest of the budget on rollouts of the trained policy, one simulation each.
-
-        On a :class:`~lftgym.envs.base.FalsificationEnv` all rollouts run as one batch (each row
-        is one episode, its observations the ones ``step`` would give); other envs are stepped.
-        """
         rng = np.random.default_rng(None if seed is None else [seed, 1])
-        base = env.unwrapped
-        if isinstance(base, FalsificationEnv):
-            self._batched_rollouts(base, evaluator, rng)
-            return
-        rollout_env = CountingEnv(env, evaluator, phase="search")
-        i = 0
-        while evaluator.remaining > 0:
-            obs, _ = rollout_env.reset()
-            done = False
-            while not done:
-                action = self._act(obs, i < self.deterministic_rollouts, rng)
-                obs, _, terminated, truncated, _ = rollout_env.step(action)
-                done = terminated or truncated
-            i += 1
+        noise = self.rollout_noise if self.algo == "td3" else 0.0
+        policy_rollouts(self.model_, env, evaluator, rng, deterministic=self.deterministic_rollouts,
+                        noise=noise)
 
-    def _batched_rollouts(self, base, evaluator: CountingEvaluator, rng: np.random.Generator) -> None:
-        n = evaluator.remaining
+
+def act(model, obs: np.ndarray, deterministic: bool, rng: np.random.Generator, noise: float = 0.0) -> np.ndarray:
+    """The actions of an SB3 ``model`` for a batch of observations; stochastic ones of a
+    deterministic policy (TD3) get Gaussian noise of standard deviation ``noise``."""
+    action, _ = model.predict(obs, deterministic=deterministic)
+    if not deterministic and noise > 0:
+        action = np.clip(action + noise * rng.standard_normal(np.shape(action)), -1.0, 1.0).astype(np.float32)
+    return action
+
+
+def policy_rollouts(model, env, evaluator: CountingEvaluator, rng: np.random.Generator, *,
+                    deterministic: int = 1, noise: float = 0.0, n: int | None = None) -> None:
+    """``n`` rollouts (default: the rest of the budget) of an SB3 policy, one simulation each.
+
+    The first ``deterministic`` are rollouts of the deterministic policy, the others stochastic.
+    On a :class:`~lftgym.envs.base.FalsificationEnv` all rollouts run as one batch (each row is
+    one episode, its observations the ones ``step`` would give); other envs are stepped. Each is
+    recorded in ``evaluator`` (phase ``"search"``) as a simulation of the env the evaluator counts
+    for, which may be another view of the same simulation (``env`` a
+    :class:`~lftgym.envs.response.ResponseView` of it).
+    """
+    n = evaluator.remaining if n is None else n
+    base = env.unwrapped
+    if isinstance(base, FalsificationEnv):
         evaluator.reserve(n)
         start = time.perf_counter()
         ro = base.rollout(n)
-        det = np.arange(n) < self.deterministic_rollouts
+        det = np.arange(n) < deterministic
         while not ro.done.all():
             obs = ro.observation()
             actions = np.zeros((n, base.action_dim))
-            for rows, deterministic in ((det, True), (~det, False)):
+            for rows, is_det in ((det, True), (~det, False)):
                 if rows.any():
-                    actions[rows] = self._act(obs[rows], deterministic, rng)
+                    actions[rows] = act(model, obs[rows], is_det, rng, noise)
             ro.advance(actions)
         wall = (time.perf_counter() - start) / n
         for i in range(n):
             info = ro.info(i, True)
             evaluator.record(info["params"], info["objective"], wall, _strip_params(info),
                              phase="search")
+        return
+    rollout_env = CountingEnv(env, evaluator, phase="search")
+    for i in range(n):
+        obs, _ = rollout_env.reset()
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = rollout_env.step(act(model, obs, i < deterministic, rng, noise))
+            done = terminated or truncated
