@@ -8,11 +8,11 @@ stable-baselines3) only when they are made.
 
 from __future__ import annotations
 
-import ast
 import inspect
 from importlib import import_module
 
 from agents.base import Agent, BudgetExceeded, CountingEvaluator, Evaluation, FalsificationResult
+from lftgym.envs import specs
 from lftgym.errors import ConfigError, LftgymError
 
 _REGISTRY: dict[str, tuple[str, str, dict]] = {
@@ -40,26 +40,15 @@ NAMES: tuple[str, ...] = tuple(_REGISTRY)
 
 
 def parse_spec(spec: str) -> tuple[str, dict]:
-    """``"name"`` or ``"name:key=value,key=value"`` (values as Python literals, else strings)
-    -> ``(name, settings)``.
+    """``"name"`` or ``"name:key=value,key=value"`` -> ``(name, settings)``
+    (:func:`lftgym.envs.specs.parse_spec`: values as Python literals, else strings).
 
     Raises
     ------
     ConfigError
         For an unknown agent name or an item that does not read ``key=value``.
     """
-    if not isinstance(spec, str):
-        raise ConfigError(f"an agent spec must be a string such as 'cmaes' or 'policy:path=DIR', got {spec!r}")
-    name, _, rest = spec.partition(":")
-    settings = {}
-    for item in filter(None, rest.split(",")):
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise ConfigError(f"agent setting {item!r} in {spec!r} must read key=value")
-        try:
-            settings[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            settings[key] = value
+    name, settings = specs.parse_spec(spec, "agent")
     if name not in _REGISTRY:
         raise ConfigError(f"unknown agent {name!r}; known agents: {', '.join(NAMES)}")
     return name, settings

@@ -39,6 +39,7 @@ from scipy.linalg import block_diag
 from lftgym._checks import check_choice, check_integer, check_number
 from lftgym.envs.error_gain import ErrorGain
 from lftgym.envs.pairs import ErrorPair, SmallSystemPair
+from lftgym.envs.specs import parse_spec
 from lftgym.errors import ConfigError
 from lftgym.statespace import zoh
 from lftgym.systems import small
@@ -318,21 +319,10 @@ def make_family(spec: str | Family, **settings) -> Family:
     ConfigError
         For an unknown family or setting, or a setting the family refuses.
     """
-    import ast
-
     if isinstance(spec, Family):
         return spec
-    if not isinstance(spec, str) or not spec:
-        raise ConfigError(f"a family spec must be a non-empty string, got {spec!r}")
-    name, _, rest = spec.partition(":")
-    for item in filter(None, _split_items(rest)):
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise ConfigError(f"family setting {item!r} in {spec!r} must read key=value")
-        try:
-            settings[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            settings[key] = value
+    name, parsed = parse_spec(spec, "family")
+    settings = {**parsed, **settings}
     if name == "saturated":
         name, settings = "small", {"systems": ("saturated",), **settings}
     if name not in FAMILIES:
@@ -345,15 +335,3 @@ def make_family(spec: str | Family, **settings) -> Family:
                           f"settings are {', '.join(known)}")
     return cls(**settings)
 
-
-def _split_items(text: str) -> list[str]:
-    """``key=value`` items separated by commas outside brackets (values may be tuples)."""
-    items, depth, start = [], 0, 0
-    for i, ch in enumerate(text):
-        depth += ch in "([{"
-        depth -= ch in ")]}"
-        if ch == "," and depth == 0:
-            items.append(text[start:i])
-            start = i + 1
-    items.append(text[start:])
-    return items
