@@ -143,3 +143,22 @@ def test_response_view_refuses_a_non_error_gain_env():
 
     with pytest.raises(ConfigError, match="needs an ErrorGain env"):
         ResponseView.of(Coverage.__new__(Coverage))
+
+
+def test_uas_family_members_are_built_once_and_observed_alike():
+    family = make_family("uas", n_segments=2, segment_steps=25, airspeeds=(25.0,),
+                         turbulence=("light",))
+    env = FamilyEnv(family=family)
+    # 18 disturbance channels, 12 error outputs (x_bar), two segments of history and the time
+    assert env.observation_space.shape == (response_dim(18, 12, 2) + 1,) and env.action_space.shape == (18,)
+    env.reset(seed=0)
+    for _ in range(2):
+        _, _, terminated, _, info = env.step(np.full(18, 0.3, np.float32))
+    assert terminated and info["member"]["kind"] in ("uas-iqc", "uas-eom") and info["reference"] is None
+    # the member's own env simulates the same run (its parameters replay the objective)
+    replay = env.member_env.evaluate(info["params"])[0]
+    assert replay == pytest.approx(info["objective"], rel=1e-9)
+    kinds = {family.member("held-out", i).kind: family.member("held-out", i).pair for i in range(6)}
+    assert set(kinds) == {"uas-iqc", "uas-eom"}
+    again = {family.member("held-out", i).kind: family.member("held-out", i).pair for i in range(6)}
+    assert all(again[k] is kinds[k] for k in kinds)          # one pair per setting, kept

@@ -299,7 +299,7 @@ class UASFamily(Family):
                   "airspeed": self.airspeeds[int(rng.integers(len(self.airspeeds)))],
                   "turbulence": self.turbulence[int(rng.integers(len(self.turbulence)))],
                   "m": self.ms[int(rng.integers(len(self.ms)))]}
-        return Member(self._pair(**choice), "uas", choice)
+        return Member(self._pair(**choice), f"uas-{choice['kind']}", choice)
 
     def settings(self):
         out = super().settings()

@@ -95,7 +95,7 @@ class FamilyEnv(gym.Env[np.ndarray, np.ndarray]):
         if terminated:
             ref = self._reference
             info.update(reference=ref, fraction=None if not ref else info["objective"] / ref,
-                        member={"kind": self._member.kind, **self._member.parameters})
+                        member={"kind": self._member.kind, "parameters": self._member.parameters})
         return obs, reward * self._scale, terminated, truncated, info
 
 
