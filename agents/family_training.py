@@ -17,7 +17,10 @@ Files in ``out``:
   seconds);
 - ``model.zip``: the final SB3 model;
 - ``checkpoint/model.zip``, ``checkpoint/state.json``: the model and the progress at the last
-  checkpoint (also written on Ctrl-C); the same command run again continues from there;
+  checkpoint (also written on Ctrl-C); the same command run again continues from there. Each
+  chunk between checkpoints is seeded by the seed and the episodes done, so PPO resumed from a
+  checkpoint trains as the uninterrupted run does (from a Ctrl-C inside a chunk it goes on from
+  where it stopped); SAC and TD3 resume with an empty replay buffer (it is not saved);
 - ``learning_curve.csv`` / ``.png``: per checkpoint, the episodes and simulations so far, the
   median score of the training episodes since the last checkpoint (their fraction of the exact
   gain, or their objective) and the validation medians of the deterministic rollout and of the
@@ -115,6 +118,11 @@ class Validation:
         return (float(np.median(det)), float(np.median(best))) if det else (np.nan, np.nan)
 
 
+def chunk_seed(seed: int, episodes: int) -> int:
+    """The seed of the training chunk that starts after ``episodes`` episodes (one integer < 2**32)."""
+    return int(np.random.SeedSequence([seed, episodes]).generate_state(1)[0])
+
+
 def best_known(family: Family, env, budget: int) -> tuple[float, int]:
     """A member's exact answer (0 simulations), else the best of CMA-ES, Monte Carlo and (where
     the member has an adjoint) the power iteration at ``budget`` simulations each."""
@@ -178,8 +186,6 @@ def train_family(*, family: Family | str, out: Path, episodes: int, n_envs: int 
         log(f"resuming from the checkpoint in {checkpoint}: {state['episodes']} of {episodes} "
             f"episodes done ({state['seconds']:.0f} s of training so far)")
         model = cls.load(checkpoint / "model.zip", env=venv, device="cpu")
-        # new members after the checkpoint (a seed of its own, still a single integer)
-        venv.seed(int(np.random.SeedSequence([seed, state["episodes"]]).generate_state(1)[0]))
     from stable_baselines3.common.logger import Logger
 
     model.set_logger(Logger(folder=None, output_formats=[]))
@@ -216,6 +222,11 @@ def train_family(*, family: Family | str, out: Path, episodes: int, n_envs: int 
         while state["episodes"] < episodes:
             goal = min(episodes, state["episodes"] + per_chunk)
             scores.clear()
+            # a chunk is a function of the model, the seed and the episodes done (its members, its
+            # actions, its minibatches), so a training resumed from a checkpoint repeats the
+            # uninterrupted one; the reset drops no episode where PPO's rollouts are whole episodes
+            model.set_random_seed(chunk_seed(seed, state["episodes"]))
+            model._last_obs = None                     # SB3 resets the env (from that seed) in learn
             model.learn(total_timesteps=(goal - state["episodes"]) * family.n_segments,
                         reset_num_timesteps=False, callback=Count())
             det, best = checks.score(model, seed)

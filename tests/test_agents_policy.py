@@ -167,6 +167,23 @@ def test_family_training_resumes_from_its_checkpoint(tmp_path, monkeypatch, caps
     assert "trained ppo on the family lti" in captured.out and "of the exact answer" in captured.out
     assert train.main(longer + ["--window", "2"]) == 2              # another training: refused
     assert "other settings (window)" in capsys.readouterr().err
+    # the same training uninterrupted ends with the same policy and the same curve: the same
+    # arithmetic in the same order (1e-9 allows for rounding only; one PPO update of these
+    # settings moves the weights by ~1e-3, and a resume that drew other members or minibatches
+    # would differ by that much)
+    whole = tmp_path / "uninterrupted"
+    assert train.main(longer[:-1] + [str(whole)]) == 0
+    from agents.policy import load_policy
+
+    resumed_model, _ = load_policy(tmp_path)
+    whole_model, _ = load_policy(whole)
+    for a, b in zip(resumed_model.policy.parameters(), whole_model.policy.parameters()):
+        np.testing.assert_allclose(a.detach().numpy(), b.detach().numpy(), rtol=1e-9, atol=1e-12)
+    curve = [r.split(",") for r in (whole / "learning_curve.csv").read_text().splitlines()[1:]]
+    assert [r[0] for r in curve] == ["16", "32", "48", "64"]
+    resumed_curve = [r.split(",") for r in rows[1:]]
+    for got, want in zip(resumed_curve[1:], curve[2:]):              # episodes 48 and 64
+        np.testing.assert_allclose(np.array(got[3:], float), np.array(want[3:], float), rtol=1e-9)
 
 
 def test_train_on_one_env_prints_the_exact_answer(tmp_path, capsys):
