@@ -118,6 +118,21 @@ def test_the_error_gain_step_runs_a_policy_by_name(lti_policy):
     assert run["curve"][-1] == run["best"] and run["invalid"]["total"] == 0
 
 
+def test_a_study_names_a_policy_agent_and_is_refused_a_missing_folder(lti_policy, tmp_path):
+    from pipeline.study.config import load_config
+
+    out, _ = lti_policy
+    config = load_config(overrides={"error_gain": {"agent": f"policy+power:path={out}"}})
+    assert config.error_gain.agent == f"policy+power:path={out}"
+    with pytest.raises(ConfigError) as refused:
+        load_config(overrides={"error_gain": {"agent": f"policy:path={tmp_path / 'none'}"}})
+    message = str(refused.value)
+    assert message.startswith("error_gain.agent: ") and "holds no trained policy" in message
+    assert "\n" not in message
+    with pytest.raises(ConfigError, match="coverage.agent: unknown agent 'cma'"):
+        load_config(overrides={"coverage": {"agent": "cma"}})
+
+
 def test_the_benchmark_runs_a_policy_by_name(lti_policy, tmp_path, capsys):
     out, _ = lti_policy
     rc = benchmark.main(["--problems", "lti-8", "pendulum", "--agents", f"policy:path={out}",

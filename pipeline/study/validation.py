@@ -110,13 +110,15 @@ def validate(config: StudyConfig) -> None:
     ConfigError
         Naming the first setting that is wrong and what to change.
     """
-    from agents import NAMES
+    from agents import NAMES, check_spec
     from pipeline.iqc.sdp import check_solver
     from pipeline.study.resources import check_memory
     if not isinstance(config, StudyConfig):
         raise ConfigError(f"the settings must be a StudyConfig, got {type(config).__name__}")
-    settings.check_fields(config, {**RULES, "coverage.agent": {"choices": NAMES},
-                                   "error_gain.agent": {"choices": NAMES}})
+    settings.check_fields(config, RULES)
+    for key, spec in (("coverage.agent", config.coverage.agent), ("error_gain.agent", config.error_gain.agent)):
+        if spec not in NAMES:          # a spec with settings ("policy:path=DIR"): made, its folder read
+            check_spec(spec, key)
     check_solver(config.iqc.solver, config.iqc.method, key="iqc.solver")
     env = config.envelope
     if not len(env.names) == len(env.lower) == len(env.upper):
