@@ -74,7 +74,10 @@ class PolicyAgent(Agent):
 
     name = "policy"
 
-    def __init__(self, *, path, deterministic_rollouts: int = 1, rollout_noise: float = 0.1) -> None:
+    def __init__(self, *, path=None, deterministic_rollouts: int = 1, rollout_noise: float = 0.1) -> None:
+        if path is None:
+            raise ConfigError("a policy agent needs path=DIR, the folder that 'lftgym train' wrote "
+                              "(agents.make('policy', path=DIR) or the spec 'policy:path=DIR')")
         self.path = str(path)
         self.deterministic_rollouts = check_int(deterministic_rollouts, "deterministic_rollouts", 0)
         self.rollout_noise = check_float(rollout_noise, "rollout_noise", 0.0)
@@ -139,14 +142,22 @@ class RefinedPolicy(Agent):
     adjoint for ``power`` and ``gradient``) spends what it has on proposals only.
     """
 
-    def __init__(self, *, refine: str, path, proposals: int = 1, sigma0: float = 0.1,
+    def __init__(self, *, refine: str, path=None, proposals: int = 1, sigma0: float = 0.1,
                  **settings) -> None:
+        from agents import make
+
         if refine not in REFINERS:
             raise ConfigError(f"refine must be one of {REFINERS}, got {refine!r}")
         self.refine = refine
         self.proposals = check_int(proposals, "proposals", 1)
         self.sigma0 = check_float(sigma0, "sigma0", 0.0, open_low=True)
+        if "x0" in settings:
+            raise ConfigError(f"policy+{refine} starts {refine} from the policy's proposal; drop x0")
         self.inner_settings = dict(settings)
+        try:                                         # the local method's settings, checked now
+            make(refine, **self.inner_settings)
+        except ConfigError as exc:
+            raise ConfigError(f"policy+{refine}, the settings of {refine}: {exc}") from None
         self._policy = PolicyAgent(path=path)
         self.path = self._policy.path
 

@@ -5,6 +5,7 @@ learning quality (that is benchmarks/bench_transfer.py)."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -116,6 +117,41 @@ def test_the_error_gain_step_runs_a_policy_by_name(lti_policy):
     assert run["n_simulations"] == 6 and len(run["curve"]) == 6
     assert env.evaluate(np.array(run["best_params"]))[0] == pytest.approx(run["best"], rel=1e-12)
     assert run["curve"][-1] == run["best"] and run["invalid"]["total"] == 0
+
+
+@pytest.mark.parametrize(("spec", "message"), [
+    ("policy", "needs path=DIR"),
+    ("policy:path", "must read key=value"),
+    ("policy:path={out},proposals=2", "has no setting 'proposals'"),
+    ("policy:path={out},deterministic_rollouts=-1", "deterministic_rollouts must be an integer >= 0"),
+    ("policy+power:path={out},proposals=0", "proposals must be an integer >= 1"),
+    ("policy+power:path={out},method=bogus", "policy\\+power, the settings of power: method must be one of"),
+    ("policy+cmaes:path={out},sigma0=-1", "sigma0 must be a finite number in \\(0"),
+    ("policy+power:path={out},x0=[1.0]", "drop x0"),
+    ("policy+power:path={out},refine=cmaes", "fixes \\['refine'\\]"),
+])
+def test_bad_policy_specs_are_refused_when_made(lti_policy, spec, message):
+    out, _ = lti_policy
+    with pytest.raises(ConfigError, match=message):
+        agents.make(spec.format(out=out))
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--family", "lti:modes=0"], "modes must be an integer in \\[1"),
+    (["--family", "lti:mode=2"], "family 'lti' has no setting 'mode'"),
+    (["--family", "nope"], "unknown family 'nope'"),
+    (["--family", "lti", "--n-envs", "0"], "--n-envs must be at least 1"),
+    (["--family", "lti", "--env", "lti-4"], "give --env or --family, not both"),
+    (["--family", "lti", "--algo-kwargs", '{"n_step": 4}'], "PPO takes no 'n_step'"),
+])
+def test_bad_training_settings_end_in_one_error_line(tmp_path, capsys, argv, message):
+    try:
+        status = train.main(argv + ["--out", str(tmp_path / "run")])
+    except SystemExit as exc:                      # refused by the argument parser
+        status = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and err[0].startswith("error: ") and re.search(message, err[0])
+    assert not (tmp_path / "run" / "checkpoint").exists()
 
 
 def test_a_study_names_a_policy_agent_and_is_refused_a_missing_folder(lti_policy, tmp_path):
