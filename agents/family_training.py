@@ -229,8 +229,9 @@ def train_family(*, family: Family | str, out: Path, episodes: int, n_envs: int 
             model._last_obs = None                     # SB3 resets the env (from that seed) in learn
             model.learn(total_timesteps=(goal - state["episodes"]) * family.n_segments,
                         reset_num_timesteps=False, callback=Count())
+            before = checks.simulations
             det, best = checks.score(model, seed)
-            state["validation_simulations"] = checks.simulations
+            state["validation_simulations"] += checks.simulations - before   # over every resume
             state["seconds"] += time.perf_counter() - start
             start = time.perf_counter()
             state["curve"].append({"episodes": state["episodes"], "simulations": state["simulations"],

@@ -213,6 +213,9 @@ def test_family_training_resumes_from_its_checkpoint(tmp_path, monkeypatch, caps
     assert "resuming from the checkpoint" in captured.out and "32 of 64 episodes done" in captured.out
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["training"]["episodes"] == 64 and config["observation"] == {"kind": "response", "window": 4}
+    # 5 rollouts on the 1 validation member at the checkpoints of 16, 48 and 64 episodes (the
+    # interrupted one at 32 is not scored), over both runs
+    assert config["training"]["validation_simulations"] == 3 * 5
     rows = (tmp_path / "learning_curve.csv").read_text().splitlines()
     assert rows[0].startswith("episodes,simulations") and [r.split(",")[0] for r in rows[1:]] == ["16", "48", "64"]
     assert "trained ppo on the family lti" in captured.out and "of the exact answer" in captured.out
