@@ -123,6 +123,17 @@ def chunk_seed(seed: int, episodes: int) -> int:
     return int(np.random.SeedSequence([seed, episodes]).generate_state(1)[0])
 
 
+def has_adjoint(env) -> bool:
+    """Whether ``env``'s simulator has an exact adjoint (the power iteration and gradients run)."""
+    from lftgym.envs.gradients import check_gradients
+
+    try:
+        check_gradients(env)
+    except ConfigError:
+        return False
+    return True
+
+
 def best_known(family: Family, env, budget: int) -> tuple[float, int]:
     """A member's exact answer (0 simulations), else the best of CMA-ES, Monte Carlo and (where
     the member has an adjoint) the power iteration at ``budget`` simulations each."""
@@ -130,14 +141,8 @@ def best_known(family: Family, env, budget: int) -> tuple[float, int]:
     if exact is not None:
         return float(exact), 0
     from agents import make
-    from lftgym.envs.gradients import check_gradients
 
-    names = ["cmaes", "monte-carlo"]
-    try:
-        check_gradients(env)
-        names.append("power")
-    except ConfigError:
-        pass
+    names = ["cmaes", "monte-carlo"] + (["power"] if has_adjoint(env) else [])
     results = [make(name).run(env, budget, seed=0) for name in names]
     return max(r.best_objective for r in results), sum(r.n_simulations for r in results)
 
