@@ -14,8 +14,8 @@ policy:path=OUT`` in the benchmark) loads as an agent:
 - ``--family SPEC``: a policy trained on a family of envs, a fresh member per episode,
   ``--n-envs`` members per batch, observing the response so far
   (:mod:`agents.family_training`, which says what it writes); checkpoints every
-  ``--checkpoint-every`` episodes, and the same command run again (after Ctrl-C, say) continues
-  from the last one and says so.
+  ``--checkpoint-every`` episodes (and at Ctrl-C or SIGTERM), and the same command run again
+  continues from the last one and says so.
 
 Examples::
 
@@ -29,7 +29,10 @@ import argparse
 import csv
 import json
 import math
+import signal
 import sys
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import gymnasium as gym
@@ -106,9 +109,28 @@ def main(argv=None) -> int:
     """
     args = parse_args(argv)
     if args.family is not None:
-        return run_command(lambda: _train_family(args), interrupted=lambda: _checkpoint_saved(args.out))
+        with _terminate_as_interrupt():
+            return run_command(lambda: _train_family(args), interrupted=lambda: _checkpoint_saved(args.out))
     return run_command(lambda: _train(args), interrupted=f"nothing was saved in {args.out} (the model "
                        "and its results are written after the rollouts)")
+
+
+@contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM (``kill PID``, a batch system's stop) as Ctrl-C while a family trains, so it too
+    saves a checkpoint; a run started in the background by a shell ignores Ctrl-C's SIGINT."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _checkpoint_saved(out: str) -> str:

@@ -5,7 +5,9 @@ learning quality (that is benchmarks/bench_transfer.py)."""
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 
 import numpy as np
 import pytest
@@ -192,15 +194,17 @@ def test_family_training_resumes_from_its_checkpoint(tmp_path, monkeypatch, caps
 
     def interrupt_second(self, model, seed):
         calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
+        if calls["n"] == 2:                # stopped as by `kill PID`: SIGTERM is Ctrl-C here
+            assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, signal.SIG_IGN)
+            os.kill(os.getpid(), signal.SIGTERM)
         return score(self, model, seed)
 
     monkeypatch.setattr(family_training.Validation, "score", interrupt_second)
     args = ["--family", "lti:n_segments=4,segment_steps=5", "--episodes", "32", "--n-envs", "8",
             "--checkpoint-every", "16", "--validation", "1", "--algo-kwargs", json.dumps(TINY),
             "--out", str(tmp_path)]
-    assert train.main(args) == 130
+    handler = signal.getsignal(signal.SIGTERM)
+    assert train.main(args) == 130 and signal.getsignal(signal.SIGTERM) is handler   # restored
     err = capsys.readouterr().err
     assert "interrupted: a checkpoint at episode 32 is saved" in err
     state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
