@@ -10,7 +10,10 @@ count the same unit as the black-box agents' and budgets compare fairly.
 
 :class:`GradientAscent` (``agents.make("gradient")``): multistart projected gradient ascent on
 the objective in the box ``[-1, 1]^param_dim``, by L-BFGS-B (SciPy, bounds as constraints) or
-by Adam with projection (clipping) onto the box.
+by Adam with projection (clipping) onto the box. Each start ends on the stopping rule of
+:func:`converged` (the objective's relative change over its last ``window`` iterations at most
+``tol``) or on its share of the budget; the result's extras say which (``converged``, ``stop``,
+``simulations``, ``values``: each start's objective per iteration).
 """
 
 from __future__ import annotations
@@ -101,6 +104,15 @@ class GradientOracle:
         return traj.objective, self.gradient(traj)
 
 
+def converged(values: list[float], tol: float, window: int) -> bool:
+    """The stopping rule of the power and gradient searches: the last ``window + 1`` objective
+    values lie within ``tol`` of the last one, relative (``max - min <= tol |J|``)."""
+    if len(values) <= window:
+        return False
+    last = values[-window - 1:]
+    return bool(max(last) - min(last) <= tol * abs(last[-1]))
+
+
 def start_points(rng: np.random.Generator, dim: int, n: int, x0=None) -> np.ndarray:
     """``n`` start points in the box: ``x0`` first when given, the others uniform at random."""
     starts = rng.uniform(-1.0, 1.0, (n, dim))
@@ -123,6 +135,8 @@ class GradientAscent(Agent):
         Number of starts; the budget is split evenly between those still to run.
     learning_rate : float
         Adam's step (in box units).
+    tol, window : float, int
+        The stopping rule of each start (:func:`converged`).
     x0 : array_like, optional
         The first start (e.g. a model seed, :mod:`agents.seeding`); the others are random.
 
@@ -136,7 +150,7 @@ class GradientAscent(Agent):
     METHODS = ("lbfgsb", "adam")
 
     def __init__(self, *, method: str = "lbfgsb", starts: int = 4, learning_rate: float = 0.05,
-                 x0=None) -> None:
+                 tol: float = 1e-3, window: int = 3, x0=None) -> None:
         if method not in self.METHODS:
             raise ConfigError(f"method must be one of {self.METHODS}, got {method!r}")
         if not learning_rate > 0:
@@ -144,6 +158,9 @@ class GradientAscent(Agent):
         self.method = method
         self.starts = check_int(starts, "starts", 1)
         self.learning_rate = float(learning_rate)
+        if not (np.isfinite(tol) and tol >= 0):
+            raise ConfigError(f"tol must be a non-negative number, got {tol!r}")
+        self.tol, self.window = float(tol), check_int(window, "window", 1)
         self.x0 = None if x0 is None else [float(v) for v in np.ravel(x0)]
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
@@ -153,36 +170,49 @@ class GradientAscent(Agent):
                               f"({oracle.cost} simulations on this env); give at least {oracle.cost}")
         rng = np.random.default_rng(seed)
         starts = start_points(rng, evaluator.param_dim, self.starts, self.x0)
-        run = 0
+        values: list[list[float]] = []
+        done = []
         for i, x in enumerate(starts):
             evals = oracle.gradients_left // (self.starts - i)
             if evals < 1:
                 continue
-            if self.method == "lbfgsb":
-                self._lbfgsb(oracle, x, evals)
-            else:
-                self._adam(oracle, x, evals)
-            run += 1
-        evaluator.result.extras.update(gradient_cost=oracle.cost, starts_run=run)
+            values.append([])
+            run = self._lbfgsb if self.method == "lbfgsb" else self._adam
+            done.append(run(oracle, x, evals, values[-1]))
+        all_done = bool(done) and all(done)
+        evaluator.result.extras.update(gradient_cost=oracle.cost, starts_run=len(done), converged=all_done,
+                                       stop="converged" if all_done else "budget",
+                                       simulations=evaluator.result.n_simulations, values=values)
 
-    @staticmethod
-    def _lbfgsb(oracle: GradientOracle, x: np.ndarray, evals: int) -> None:
+    def _lbfgsb(self, oracle: GradientOracle, x: np.ndarray, evals: int, values: list[float]) -> bool:
+        """L-BFGS-B from ``x``; True if it stopped on the rule (each iteration's value in ``values``)."""
         def fun(p):
             value, grad = oracle.value_and_gradient(p)
             return -value[0], -grad[0]
 
+        def callback(intermediate_result):
+            values.append(-float(intermediate_result.fun))
+            if converged(values, self.tol, self.window):
+                raise StopIteration
+
         try:
-            minimize(fun, x, jac=True, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * x.size,
+            minimize(fun, x, jac=True, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * x.size, callback=callback,
                      options={"maxfun": evals, "maxiter": evals, "ftol": 0.0, "gtol": 1e-12})
         except BudgetExceeded:   # SciPy may overrun maxfun by a line-search step: stop there
             pass
+        return converged(values, self.tol, self.window)
 
-    def _adam(self, oracle: GradientOracle, x: np.ndarray, evals: int, beta1: float = 0.9,
-              beta2: float = 0.999, eps: float = 1e-8) -> None:
+    def _adam(self, oracle: GradientOracle, x: np.ndarray, evals: int, values: list[float],
+              beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-8) -> bool:
+        """Adam from ``x``; True if it stopped on the rule (each step's value in ``values``)."""
         m, v = np.zeros_like(x), np.zeros_like(x)
         for t in range(1, evals + 1):
-            _, grad = oracle.value_and_gradient(x)
+            value, grad = oracle.value_and_gradient(x)
+            values.append(float(value[0]))
+            if converged(values, self.tol, self.window):
+                return True
             m = beta1 * m + (1 - beta1) * grad[0]
             v = beta2 * v + (1 - beta2) * grad[0] ** 2
             step = (m / (1 - beta1 ** t)) / (np.sqrt(v / (1 - beta2 ** t)) + eps)
             x = np.clip(x + self.learning_rate * step, -1.0, 1.0)
+        return False

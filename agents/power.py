@@ -17,7 +17,17 @@ application of ``M`` is a forward run and its adjoint (``gradient_cost`` simulat
   ``M`` is positive semi-definite each simulated vector's ratio is at least its Ritz vector's.
 - ``method="power"`` (nonlinear maps, or ``d`` affine in the parameters): the Tierno-Murray-Doyle
   iteration ``a <- (P^T P)^+ P^T G'(P a)^T G(P a)``, rescaled (to the box, or to the previous
-  input norm) and projected onto the box, with random restarts when it stalls.
+  input norm) and projected onto the box, with random restarts when it stalls. ``starts``
+  iterates advance together: one batched forward run and one batched adjoint per iteration, so
+  a search costs about ``1 / starts`` of the wall time of the same simulations run one by one.
+
+Stopping rule (both methods; the result's extras say which ended the search): an iterate has
+converged when its Rayleigh quotient (the objective ``J``, whose square is the quotient of
+``M``) changed by at most ``tol`` relative over its last ``window`` iterations
+(``max - min <= tol J`` over ``window + 1`` values); Lanczos also stops when its Ritz residual
+vanishes. The search ends when every iterate has converged (``converged = True``) or when the
+budget has no room for another iteration (``converged = False``); ``simulations`` is what it used,
+``values`` each iterate's objective per iteration (the convergence curve).
 
 Parameter bounds: every simulated vector lies in the box (the ratio of a linear map is invariant
 to scaling, so the Lanczos vectors are scaled to ``max |a| = 1``). The envelope constraint (UAS
@@ -36,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 
 from agents.base import Agent, CountingEvaluator, check_int
-from agents.gradient import GradientOracle, start_points
+from agents.gradient import GradientOracle, converged, start_points
 from lftgym.envs.gradients import is_linear, parametrisation_gram
 from lftgym.errors import ConfigError
 
@@ -56,15 +66,17 @@ def _to_box(a: np.ndarray) -> np.ndarray:
     return a / peak if peak > 0 else a
 
 
-def lanczos(oracle: GradientOracle, x0: np.ndarray, gram: np.ndarray, *, tol: float = 1e-12) -> float:
-    """Run the Ritz-power Lanczos iteration (module docstring) until the budget or convergence.
+def lanczos(oracle: GradientOracle, x0: np.ndarray, gram: np.ndarray, *, tol: float = 1e-12,
+            rule: tuple[float, int] = (1e-6, 3)) -> dict:
+    """Run the Ritz-power Lanczos iteration (module docstring) until convergence or the budget.
 
-    Returns the last Ritz value (the estimate of the supremum of the ratio on the Krylov space).
+    Returns ``ritz_value`` (the last Ritz value: the estimate of the supremum of the ratio on the
+    Krylov space), ``converged``, ``values`` (the Ritz values per iteration).
     """
     pinv = gram_pinv(gram)
     x = _to_box(pinv @ (gram @ x0))
-    X, outputs, adjoints = [], [], []
-    theta = 0.0
+    X, outputs, adjoints, values = [], [], [], []
+    theta, done = 0.0, False
     while oracle.gradients_left >= 1:
         traj = oracle.simulate(x)
         X.append(x)
@@ -78,50 +90,75 @@ def lanczos(oracle: GradientOracle, x0: np.ndarray, gram: np.ndarray, *, tol: fl
         lam, Z = np.linalg.eigh(W.T @ H @ W)
         y = W @ Z[:, -1]
         theta = float(np.sqrt(max(lam[-1], 0.0)))
+        values.append(theta)
         ritz = Xa.T @ y
         step = pinv @ (Ga.T @ y)                     # M applied to the Ritz vector
         residual = step - lam[-1] * ritz
-        if residual @ gram @ residual <= tol * max(lam[-1], 1e-300) ** 2 * (ritz @ gram @ ritz):
-            x = _to_box(ritz)                       # invariant subspace: the Ritz vector is exact
+        if (residual @ gram @ residual <= tol * max(lam[-1], 1e-300) ** 2 * (ritz @ gram @ ritz)
+                or converged(values, *rule)):
+            x, done = _to_box(ritz), True           # the Ritz vector is (to the rule) exact
             break
         x = _to_box(step)
     else:
         x = _to_box(ritz) if X else x
     if oracle.evaluator.remaining >= 1:            # record the final Ritz vector's own run
         oracle.simulate(x)
-    return theta
+    return {"ritz_value": theta, "converged": done, "values": values}
 
 
 def tmd_power(oracle: GradientOracle, rng: np.random.Generator, x0: np.ndarray, gram: np.ndarray, *,
-              scale: str = "box", patience: int = 3, shrink: float = 0.7) -> int:
-    """The Tierno-Murray-Doyle power iteration, projected on the box; returns the restarts made.
+              scale: str = "box", patience: int = 3, shrink: float = 0.7,
+              rule: tuple[float, int] = (1e-3, 3)) -> dict:
+    """The Tierno-Murray-Doyle power iteration on a block of iterates ``x0`` (starts, dim),
+    projected on the box, until each has converged (``rule = (tol, window)``) or the budget.
 
-    A run whose valid prefix ends before the horizon (it left the envelope H: not a witness over
-    the whole horizon) is not continued by an adjoint: the iterate is shrunk by ``shrink`` (and
-    so is the amplitude of the later iterates) and simulated again.
+    Per iteration, the iterates not yet converged are simulated in one batch and those whose run
+    is valid over the horizon get one batched adjoint. A run whose valid prefix ends before the
+    horizon (it left the envelope H: not a witness over the whole horizon) is not continued by an
+    adjoint: its iterate is shrunk by ``shrink`` (and so is the amplitude of its later iterates)
+    and simulated again. An iterate that stalls ``patience`` iterations without improving (and
+    has not converged) restarts at random. Returns ``restarts``, ``converged`` (every iterate),
+    ``starts_converged`` and ``values`` (per iterate, the objective at each adjoint iteration).
     """
     pinv = gram_pinv(gram)
-    x = _to_box(x0) if scale == "box" else np.clip(x0, -1.0, 1.0)
-    best, stall, restarts, amplitude = -np.inf, 0, 0, 1.0
-    while oracle.gradients_left >= 1:
-        traj = oracle.simulate(x)
-        if traj.ended[0]:
-            x, amplitude = shrink * x, shrink * amplitude
+    x = np.array([_to_box(v) if scale == "box" else np.clip(v, -1.0, 1.0) for v in np.atleast_2d(x0)])
+    n = x.shape[0]
+    best, stall = np.full(n, -np.inf), np.zeros(n, dtype=int)
+    amplitude, restarts = np.ones(n), 0
+    values: list[list[float]] = [[] for _ in range(n)]
+    done = np.zeros(n, dtype=bool)
+    while not done.all():
+        todo = np.flatnonzero(~done)
+        todo = todo[np.argsort(-best[todo], kind="stable")][:oracle.gradients_left]   # best first
+        if todo.size == 0:
+            break
+        traj = oracle.simulate(x[todo])
+        ended = traj.ended
+        x[todo[ended]] *= shrink
+        amplitude[todo[ended]] *= shrink
+        run = np.flatnonzero(~ended)
+        if run.size == 0:
             continue
-        value = -np.inf if traj.diverged[0] else float(traj.objective[0])
-        direction = pinv @ oracle.adjoint(traj, traj.pair.dy)[0]
-        stall = 0 if value > best * (1 + 1e-9) else stall + 1
-        best = max(best, value)
-        if stall >= patience or not np.any(direction) or not np.all(np.isfinite(direction)):
-            x = amplitude * rng.uniform(-1.0, 1.0, x.size)
-            stall, best, restarts = 0, -np.inf, restarts + 1
-            continue
-        if scale == "box":
-            x = amplitude * _to_box(direction)
-        else:
-            norm_x, norm_dir = np.sqrt(x @ gram @ x), np.sqrt(direction @ gram @ direction)
-            x = np.clip(direction * (norm_x / norm_dir if norm_dir > 0 else 1.0), -1.0, 1.0)
-    return restarts
+        directions = oracle.adjoint(traj.take(run), traj.pair.dy[run]) @ pinv.T
+        for j, i in zip(run, todo[run]):
+            value = -np.inf if traj.diverged[j] else float(traj.objective[j])
+            values[i].append(value)
+            stall[i] = 0 if value > best[i] * (1 + 1e-9) else stall[i] + 1
+            best[i] = max(best[i], value)
+            direction = directions[np.searchsorted(run, j)]
+            if np.isfinite(value) and converged(values[i], *rule):
+                done[i] = True
+            elif stall[i] >= patience or not np.any(direction) or not np.all(np.isfinite(direction)):
+                x[i] = amplitude[i] * rng.uniform(-1.0, 1.0, x.shape[1])
+                stall[i], best[i], restarts = 0, -np.inf, restarts + 1
+                values[i] = []
+            elif scale == "box":
+                x[i] = amplitude[i] * _to_box(direction)
+            else:
+                norm_x, norm_dir = np.sqrt(x[i] @ gram @ x[i]), np.sqrt(direction @ gram @ direction)
+                x[i] = np.clip(direction * (norm_x / norm_dir if norm_dir > 0 else 1.0), -1.0, 1.0)
+    return {"restarts": restarts, "converged": bool(done.all()), "starts_converged": int(done.sum()),
+            "values": values}
 
 
 class PowerIteration(Agent):
@@ -137,21 +174,29 @@ class PowerIteration(Agent):
         previous input norm (Tierno et al.'s fixed-norm iteration), then clip to the box.
     patience : int
         Power iteration only: restart at random after this many iterations without improvement.
+    starts : int
+        Power iteration only: iterates advanced together in one batch (the first is ``x0``
+        where given, the others uniform at random).
+    tol, window : float, int
+        The stopping rule (module docstring): relative change of the objective over the last
+        ``window`` iterations at most ``tol``.
     x0 : array_like, optional
         The start (e.g. a model seed, :mod:`agents.seeding`); default uniform at random.
 
     Notes
     -----
-    One iteration costs the env's ``gradient_cost`` simulations (a forward run and its adjoint,
-    :class:`~agents.gradient.GradientOracle`); the Lanczos iteration spends one more to simulate
-    its final Ritz vector when the budget allows. A budget below one iteration and an env without
-    an adjoint are refused (:class:`ConfigError`) before anything runs.
+    One iteration of one iterate costs the env's ``gradient_cost`` simulations (a forward run and
+    its adjoint, :class:`~agents.gradient.GradientOracle`); the Lanczos iteration spends one more
+    to simulate its final Ritz vector when the budget allows. A budget below one iteration and an
+    env without an adjoint are refused (:class:`ConfigError`) before anything runs. The result's
+    extras: ``method``, ``gradient_cost``, ``converged``, ``stop`` (``"converged"`` or
+    ``"budget"``), ``simulations``, ``values``, and ``ritz_value`` (Lanczos) or ``restarts``.
     """
 
     name = "power"
 
     def __init__(self, *, method: str = "auto", scale: str = "box", patience: int = 3,
-                 x0=None) -> None:
+                 starts: int = 4, tol: float = 1e-3, window: int = 3, x0=None) -> None:
         if method not in METHODS:
             raise ConfigError(f"method must be one of {METHODS}, got {method!r}")
         if scale not in SCALES:
@@ -159,6 +204,11 @@ class PowerIteration(Agent):
         self.method = method
         self.scale = scale
         self.patience = check_int(patience, "patience", 1)
+        self.starts = check_int(starts, "starts", 1)
+        self.window = check_int(window, "window", 1)
+        if not (np.isfinite(tol) and tol >= 0):
+            raise ConfigError(f"tol must be a non-negative number, got {tol!r}")
+        self.tol = float(tol)
         self.x0 = None if x0 is None else [float(v) for v in np.ravel(x0)]
 
     def _search(self, env, evaluator: CountingEvaluator, seed: int | None) -> None:
@@ -173,11 +223,15 @@ class PowerIteration(Agent):
             raise ConfigError("method='lanczos' needs a linear pair with d linear in the parameters; "
                               "use method='power' (or 'auto') on this env")
         rng = np.random.default_rng(seed)
-        x0 = start_points(rng, evaluator.param_dim, 1, self.x0)[0]
         gram = parametrisation_gram(env)
         extras = {"method": method, "gradient_cost": oracle.cost}
         if method == "lanczos":
-            extras["ritz_value"] = lanczos(oracle, x0, gram)
+            x0 = start_points(rng, evaluator.param_dim, 1, self.x0)[0]
+            extras.update(lanczos(oracle, x0, gram))
         else:
-            extras["restarts"] = tmd_power(oracle, rng, x0, gram, scale=self.scale, patience=self.patience)
+            x0 = start_points(rng, evaluator.param_dim, self.starts, self.x0)
+            extras.update(tmd_power(oracle, rng, x0, gram, scale=self.scale, patience=self.patience,
+                                    rule=(self.tol, self.window)))
+        extras.update(stop="converged" if extras["converged"] else "budget",
+                      simulations=evaluator.result.n_simulations)
         evaluator.result.extras.update(extras)

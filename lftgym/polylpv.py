@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from lftgym._checks import as_finite_array
+from lftgym.backend import array_namespace
 from lftgym.errors import ShapeError
 
 
@@ -14,7 +15,9 @@ class PolyLPV:
     """A discrete-time LPV system whose matrix is a polynomial in the scheduling parameters.
 
     ``[x(k+1); y(k)] = M(rho(k)) [x(k); u(k)]`` with
-    ``M(rho) = sum_alpha rho^alpha M_alpha`` (eq. (1), (7)).
+    ``M(rho) = sum_alpha rho^alpha M_alpha`` (eq. (1), (7)). :meth:`monomials`, :meth:`matrices`
+    and :meth:`step` are backend-generic (numpy, complex included, or JAX arrays:
+    :func:`~lftgym.backend.array_namespace`), so the compiled simulators step the same model.
 
     Parameters
     ----------
@@ -69,19 +72,21 @@ class PolyLPV:
 
     def monomials(self, rho) -> np.ndarray:
         """Values ``rho^alpha`` of every term, shape ``(..., n_terms)``."""
-        rho = np.asarray(rho)
+        xp = array_namespace(rho)
+        rho = xp.asarray(rho)
         if rho.shape[-1:] != (self.n_params,):
             raise ShapeError(f"rho must have last dimension {self.n_params}, got {rho.shape}")
-        return np.prod(rho[..., None, :] ** self.exponents, axis=-1)
+        return xp.prod(rho[..., None, :] ** self.exponents, axis=-1)
 
     def matrices(self, rho) -> np.ndarray:
         """``M(rho)`` of shape ``(..., nx + ny, nx + nu)`` for ``rho`` of shape ``(..., l)``."""
-        return np.einsum("...t,trc->...rc", self.monomials(rho), self.coefficients)
+        return array_namespace(rho).einsum("...t,trc->...rc", self.monomials(rho), self.coefficients)
 
     def step(self, x, u, rho) -> tuple[np.ndarray, np.ndarray]:
         """One step: returns ``(x(k+1), y(k))`` over any leading batch shape."""
-        z = np.concatenate([np.asarray(x), np.asarray(u)], axis=-1)
-        out = np.einsum("...rc,...c->...r", self.matrices(rho), z)
+        xp = array_namespace(x, u, rho)
+        z = xp.concatenate([xp.asarray(x), xp.asarray(u)], axis=-1)
+        out = xp.einsum("...rc,...c->...r", self.matrices(rho), z)
         return out[..., :self.nx], out[..., self.nx:]
 
     def __repr__(self) -> str:

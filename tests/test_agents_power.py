@@ -12,6 +12,7 @@ import agents
 from agents.problems import problem
 from agents.seeding import model_worst_case
 from lftgym.envs import ErrorGain
+from lftgym.envs.uas_gradients import UASAdjoint
 from lftgym.errors import ConfigError
 
 
@@ -105,9 +106,9 @@ def test_power_shrinks_iterates_that_leave_the_envelope():
     bounds = ErrorGain(pair="uas", **short).pair.default_bounds
     env = ErrorGain(pair="uas", signals={n: (5.0 * lo, 5.0 * hi) for n, (lo, hi) in bounds.items()},
                     **short)
-    result = agents.make("power").run(env, 45, seed=0)
+    result = agents.make("power", starts=1).run(env, 45, seed=0)      # one iterate: its runs in order
     forwards = [e for e in result.evaluations if e.info["kind"] == "forward"]
-    assert result.extras["method"] == "power" and result.extras["gradient_cost"] == 10
+    assert result.extras["method"] == "power" and result.extras["gradient_cost"] == UASAdjoint(env.pair).gradient_cost
     assert forwards[0].info["ended"]               # the random start leaves H
     shrunk = [(a, b) for a, b in pairwise(forwards) if a.info["ended"]]
     assert shrunk and all(np.max(np.abs(b.params)) == pytest.approx(0.7 * np.max(np.abs(a.params)))
@@ -124,3 +125,34 @@ def test_seeded_power_refuses_a_budget_without_room_for_an_iteration():
     with pytest.raises(ConfigError, match="seed's run plus one power iteration \\(3 simulations"):
         agents.make("seeded", agent="power", model="pair").run(env, 2, seed=0)
     assert agents.make("seeded", agent="power", model="pair").run(env, 3, seed=0).n_simulations == 3
+
+
+def test_block_power_iteration_runs_its_starts_together_and_stops_on_the_rule():
+    env = ErrorGain(pair="small", system="duffing", n_segments=4, segment_steps=5)
+    cost = env.pair.gradient_cost
+    result = agents.make("power", starts=3, tol=1e-4, window=3).run(env, 3000, seed=0)
+    ex = result.extras
+    assert ex["stop"] == "converged" and ex["converged"] and ex["starts_converged"] == 3
+    assert ex["simulations"] == result.n_simulations < 3000
+    for values in ex["values"]:             # the rule, checked on the recorded curves
+        last = values[-4:]
+        assert len(values) >= 4 and max(last) - min(last) <= 1e-4 * last[-1]
+    kinds = [e.info["kind"] for e in result.evaluations]
+    assert kinds[:3 + 3 * (cost - 1)] == ["forward"] * 3 + ["adjoint"] * 3 * (cost - 1)   # one batch
+    assert result.best_objective >= max(max(v) for v in ex["values"])      # restarts may have found more
+    short = agents.make("power", starts=3).run(env, 2 * 3 * cost, seed=0)
+    assert short.extras["stop"] == "budget" and not short.extras["converged"]
+    assert short.extras["simulations"] == short.n_simulations <= 2 * 3 * cost
+
+
+@pytest.mark.parametrize("method", ["lbfgsb", "adam"])
+def test_gradient_ascent_stops_on_the_rule_and_says_so(method):
+    env = ErrorGain(pair="small", system="duffing", n_segments=4, segment_steps=5)
+    result = agents.make("gradient", method=method, starts=2, tol=1e-4).run(env, 4000, seed=0)
+    ex = result.extras
+    assert ex["stop"] == "converged" and ex["converged"] and ex["starts_run"] == 2
+    assert ex["simulations"] == result.n_simulations < 4000
+    for values in ex["values"]:
+        assert len(values) >= 4 and max(values[-4:]) - min(values[-4:]) <= 1e-4 * abs(values[-1])
+    short = agents.make("gradient", method=method, starts=2).run(env, 4 * env.pair.gradient_cost, seed=0)
+    assert short.extras["stop"] == "budget" and not short.extras["converged"]

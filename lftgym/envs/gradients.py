@@ -24,11 +24,12 @@ pair's trajectory is zero after the prefix, and the gradient is that of the pref
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from lftgym.envs.base import check_batch
+from lftgym.envs.base import check_batch, tree_take
 from lftgym.envs.error_gain import ErrorGain
 from lftgym.envs.pairs import PairTrajectory
 from lftgym.envs.uas_pair import UASPair
@@ -117,6 +118,18 @@ class Trajectory:
     input_sq: np.ndarray
     diverged: np.ndarray
     ended: np.ndarray
+
+    def take(self, rows: np.ndarray) -> Trajectory:
+        """The runs ``rows`` (indices) alone, e.g. to take the adjoint of some rows only."""
+        rows = np.asarray(rows, dtype=int)
+        batch = self.params.shape[0]
+        run = self.pair
+        pair = dataclasses.replace(run, d=run.d[rows], dy=run.dy[rows], states=tree_take(run.states, rows, batch),
+                                   diverged=run.diverged[rows], left_envelope=run.left_envelope[rows],
+                                   valid=None if run.valid is None else run.valid[rows],
+                                   reason=None if run.reason is None else run.reason[rows])
+        return Trajectory(self.params[rows], pair, self.objective[rows], self.error_sq[rows],
+                          self.input_sq[rows], self.diverged[rows], self.ended[rows])
 
 
 def simulate(env, params, *, seed: int | None = None) -> Trajectory:

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from lftgym.backend import array_namespace
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.integrate import rk4_step
 from lftgym.linearize import linearize
@@ -231,14 +232,15 @@ class LTIPair(ErrorPair):
 
 
 def default_scheduling(model: PolyLPV, variable_names: Sequence[str]) -> Scheduling:
-    """rho = the model's own deviation variables named by ``model.param_names`` (quasi-LPV)."""
+    """rho = the model's own deviation variables named by ``model.param_names`` (quasi-LPV;
+    backend-generic)."""
     names = list(variable_names)
     missing = [p for p in model.param_names if p not in names]
     if missing:
         raise ConfigError(f"the PolyLPV parameters {missing} are not variables of the system "
                           f"{names}; pass scheduling=callable(x_bar, u_bar) -> rho")
     idx = [names.index(p) for p in model.param_names]
-    return lambda x, u: np.concatenate([x, u], axis=-1)[..., idx]
+    return lambda x, u: array_namespace(x, u).concatenate([x, u], axis=-1)[..., idx]
 
 
 class SmallSystemPair(ErrorPair):

@@ -1,24 +1,37 @@
 """Forward runs and adjoints of the UAS pairs (:class:`lftgym.envs.uas_pair.UASPair`).
 
-The adjoint of the map ``d -> delta y`` is a reverse recursion through the Jacobians of one
-sample of the closed loop, each taken by complex step (exact to rounding: the EOM, aerodynamics,
-propulsion, wind rotation, controller and Dryden filters are complex-step safe, the actuators'
-saturations are ``np.clip``, whose complex form passes the imaginary part where a limit is not
-active and zeroes it where it is; the heading wrap is applied to the real part). One sample is
-:meth:`lftgym.systems.uas.closed_loop.ClosedLoop.step`, the body of ``ClosedLoop.advance``
-(:func:`loop_step` only flattens its states): one code path for the physics. The forward run
-here steps it sample by sample and keeps the states; the tests check that it reproduces
-``env.evaluate`` to rounding.
+The adjoint of the map ``d -> delta y`` is a reverse recursion through one sample of each closed
+loop, :func:`loop_step` (:meth:`lftgym.systems.uas.closed_loop.ClosedLoop.step` on flattened
+states: one code path for the physics), ``lambda(k) = F_s(k)^T lambda(k+1) + (+-1) E^T w(k)``,
+``g(k) = F_d(k)^T lambda(k+1)``, two ways:
 
-The validity rule of the UAS envs (a run counts up to its last valid sample) is
-:meth:`UASPair.validity`; the adjoint sees zero cotangents after the prefix.
+- compiled (the default where JAX is available, :mod:`lftgym.backend`): the forward run is one
+  jitted ``lax.scan`` and each sample's vector-Jacobian product ``F^T lambda`` is taken by reverse
+  mode (``jax.vjp`` of the step, recomputed in a reversed ``lax.scan``: only the states are kept);
+- numpy (the reference): the Jacobians of each sample by complex step (exact to rounding: the EOM,
+  aerodynamics, propulsion, wind rotation, controller and Dryden filters are complex-step safe,
+  the actuators' saturations are ``np.clip``, whose complex form passes the imaginary part where
+  a limit is not active and zeroes it where it is; the heading wrap is applied to the real part).
+
+The tests hold the two to each other and the forward run to ``env.evaluate``. The validity rule
+of the UAS envs (a run counts up to its last valid sample) is :meth:`UASPair.validity`; the
+adjoint sees zero cotangents after the prefix, and a sample whose successor lies beyond it passes
+no cotangent back (the product with a zero cotangent, taken as zero even where a diverging
+sample's Jacobian is not finite).
 """
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
+from lftgym.backend import Scan, array_namespace, bucket, jax_module, pad_rows
 from lftgym.envs.pairs import PairTrajectory
+
+#: simulations one forward run plus its adjoint are charged on each path (see UASAdjoint)
+NUMPY_GRADIENT_COST = 10
+COMPILED_GRADIENT_COST = 5
 
 
 def loop_sizes(loop) -> tuple[int, int, int, int]:
@@ -52,7 +65,7 @@ def loop_step(loop, s: np.ndarray, d: np.ndarray, ref_bar: np.ndarray, cos_h: np
     noise_path = loop._to_path_frame(d[:, 6:] * loop.measurement_sigmas, cos_h, sin_h, wrap=False)
     following, u_bar, _ = loop.step(x_bar, act, ctrl, eta, ref_bar=ref_bar, cos_h=cos_h, sin_h=sin_h,
                                     noise_path=noise_path, wind=d[:, :3], drive=d[:, 3:6] @ loop._Bw.T)
-    return np.concatenate(following, axis=1), x_bar, u_bar
+    return array_namespace(s).concatenate(following, axis=1), x_bar, u_bar
 
 
 def _reference(loop, batch: int, steps: int):
@@ -69,6 +82,78 @@ def _initial(loop, batch: int) -> np.ndarray:
     return np.concatenate([state.x_bar, state.actuators, state.controller, state.dryden], axis=1)
 
 
+def _flat_sample(loop, carry, inputs):
+    """:func:`loop_step` as the body of a time loop: keeps the state before the sample."""
+    (s,), (d, ref_bar, cos_h, sin_h) = carry, inputs
+    s_next, x_bar, u_bar = loop_step(loop, s, d, ref_bar, cos_h, sin_h)
+    return (s_next,), (s, x_bar, u_bar)
+
+
+class _LoopAdjoint:
+    """The forward run (states kept) and the compiled reverse recursion of one loop, built once
+    per loop (loops are shared between pairs: :func:`lftgym.envs.uas_pair.reference_loop`)."""
+
+    def __init__(self, loop) -> None:
+        self.loop = loop
+        self.forward = Scan(lambda c, i: _flat_sample(loop, c, i), name="the UAS closed loop (adjoint run)",
+                            compiled=loop._scan.compiled)
+        jax = jax_module() if self.forward.compiled else None
+        self.reverse = None if jax is None else jax.jit(self._reverse)
+
+    def _reverse(self, states, d, ref_bar, cos_h, sin_h, w, passes):
+        jax = jax_module()
+        jnp = jax.numpy
+        swap = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
+
+        def body(lam, sample):
+            s, d_k, ref_k, cos_k, sin_k, w_k, pass_k = sample
+            _, vjp = jax.vjp(lambda s_, d_: loop_step(self.loop, s_, d_, ref_k, cos_k, sin_k)[0], s, d_k)
+            cot_s, cot_d = vjp(lam)
+            cot_s = jnp.where(pass_k[:, None], cot_s, 0.0)
+            return cot_s.at[:, :12].add(w_k), jnp.where(pass_k[:, None], cot_d, 0.0)
+
+        inputs = tuple(swap(a) for a in (states, d, ref_bar, cos_h, sin_h, w, passes))
+        _, g = jax.lax.scan(body, jnp.zeros_like(states[:, 0]), inputs, reverse=True)
+        return swap(g)
+
+    def adjoint_compiled(self, states, d, reference, w, passes) -> np.ndarray:
+        batch = d.shape[0]
+        rows = bucket(batch)
+        args = pad_rows((states, d, *reference, w, passes), rows)
+        return np.array(self.reverse(*args)[:batch])
+
+    def adjoint_numpy(self, states, d, reference, w, passes) -> np.ndarray:
+        from lftgym.envs.pairs import _COMPLEX_STEP
+        ref_bar, cos_h, sin_h = reference
+        batch, steps, n_s = states.shape
+        m = n_s + d.shape[2]
+        probe = 1j * _COMPLEX_STEP * np.eye(m)
+        lam = np.zeros((batch, n_s))
+        rows = np.repeat(np.arange(batch), m)
+        g = np.zeros((batch, steps, d.shape[2]))
+        for k in range(steps - 1, -1, -1):
+            z = (np.concatenate([states[:, k], d[:, k]], axis=1)[:, None, :] + probe).reshape(-1, m)
+            with np.errstate(all="ignore"):
+                s_next, _, _ = loop_step(self.loop, z[:, :n_s], z[:, n_s:], ref_bar[rows, k],
+                                         cos_h[rows, k], sin_h[rows, k])
+            jac = s_next.imag.reshape(batch, m, n_s) / _COMPLEX_STEP
+            jac = np.where(passes[:, k, None, None], jac, 0.0)   # no NaN from beyond the prefix
+            cot = np.einsum("bjo,bo->bj", jac, lam)
+            lam = cot[:, :n_s]
+            lam[:, :12] += w[:, k]                      # x_bar(k) is the output of sample k
+            g[:, k] = cot[:, n_s:]
+        return g
+
+
+_ADJOINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _loop_adjoint(loop) -> _LoopAdjoint:
+    if loop not in _ADJOINTS:
+        _ADJOINTS[loop] = _LoopAdjoint(loop)
+    return _ADJOINTS[loop]
+
+
 class UASAdjoint:
     """``simulate`` and ``adjoint`` (the :class:`ErrorPair` protocol's gradient part) of a UASPair.
 
@@ -80,75 +165,61 @@ class UASAdjoint:
     ----------
     linear : bool
         False (saturations, angles, the nonlinear EOM).
+    compiled : bool
+        Whether the compiled path runs (both loops compiled), else the numpy reference.
     gradient_cost : int
-        Simulations one forward run plus its adjoint are charged: the forward run, and the
-        complex-step Jacobians of the step map (``n_s + 18`` directions per loop, batched in one
-        call per sample) with the reverse recursion. ``benchmarks/bench_gradients.py --problems
-        uas --batch 1 8`` measured 1.8-1.9 (batch 1) and 5.2-9.0 (batch 8) times ``evaluate`` per
-        row in two runs on the shared development machine; the charge is the largest, rounded up.
+        Simulations one forward run plus its adjoint are charged (:data:`COMPILED_GRADIENT_COST`
+        or :data:`NUMPY_GRADIENT_COST`), each the largest of the measured ``grad/evaluate`` of
+        ``benchmarks/bench_gradients.py --problems uas --batch 1 8``, rounded up: numpy 1.8-1.9
+        (batch 1) and 5.2-9.0 (batch 8) in two runs; compiled: see the README of benchmarks.
     """
 
     linear = False
-    gradient_cost = 10
 
     def __init__(self, pair) -> None:
         self.pair = pair
         self.loops = [pair.reference] + ([pair.model] if pair.model is not None else [])
+        self._adjoints = [_loop_adjoint(loop) for loop in self.loops]
+
+    @property
+    def compiled(self) -> bool:
+        return all(a.reverse is not None and a.forward.compiled for a in self._adjoints)
+
+    @property
+    def gradient_cost(self) -> int:
+        return COMPILED_GRADIENT_COST if self.compiled else NUMPY_GRADIENT_COST
 
     def simulate(self, d: np.ndarray, noise=None) -> PairTrajectory:
         """Both loops over ``d`` (batch, N, 18), keeping each sample's flat states."""
         pair = self.pair
         batch, steps = d.shape[:2]
-        ref_bar, cos_h, sin_h = _reference(pair.reference, batch, steps)
+        reference = _reference(pair.reference, batch, steps)
         states, xs, us = [], [], []
+        for loop, adj in zip(self.loops, self._adjoints):
+            _, (hist, x_hist, u_hist) = adj.forward((_initial(loop, batch),), (d, *reference))
+            states.append(hist)
+            xs.append(x_hist)
+            us.append(u_hist)
         with np.errstate(all="ignore"):
-            for loop in self.loops:
-                s = _initial(loop, batch)
-                hist = np.empty((batch, steps, s.shape[1]))
-                x_hist, u_hist = np.empty((batch, steps, 12)), np.empty((batch, steps, 6))
-                for k in range(steps):
-                    hist[:, k] = s
-                    s, x_hist[:, k], u_hist[:, k] = loop_step(loop, s, d[:, k], ref_bar[:, k],
-                                                              cos_h[:, k], sin_h[:, k])
-                states.append(hist)
-                xs.append(x_hist)
-                us.append(u_hist)
-        valid, reason, left = pair.validity(xs, us)
+            valid, reason, left = pair.validity(xs, us)
+            dy = xs[0] - xs[1] if len(xs) > 1 else xs[0]
         diverged = np.zeros(batch, dtype=bool)                  # a diverging row has ended instead
-        dy = xs[0] - xs[1] if len(xs) > 1 else xs[0]
         dy = np.where(valid[:, :, None], dy, 0.0)
         return PairTrajectory(np.where(valid[:, :, None], d, 0.0), dy,
-                              {"states": states, "reference": (ref_bar, cos_h, sin_h), "d": d},
+                              {"states": states, "reference": reference, "d": d},
                               diverged, left, noise, valid, reason)
 
     def adjoint(self, trajectory: PairTrajectory, cotangent: np.ndarray) -> np.ndarray:
-        """Reverse recursion through the complex-step Jacobians of :func:`loop_step`, per loop:
-        ``lambda_l(k) = F_s(k)^T lambda_l(k+1) + (+-1) E^T w(k)`` (``E`` picks x_bar, the output;
-        + for the reference, - for the model) and ``g(k) = sum_l F_d(k)^T lambda_l(k+1)``, from
-        ``lambda_l(N) = 0``; cotangents after the valid prefix are zero."""
-        from lftgym.envs.pairs import _COMPLEX_STEP
+        """The reverse recursion of the module docstring, per loop (+ for the reference, - for the
+        model: ``delta y = x_ref - x_mod``), from ``lambda_l(N) = 0``; cotangents after the valid
+        prefix are zero, and sample ``k`` passes its cotangent back only if ``k + 1`` is valid."""
         info, valid = trajectory.states, trajectory.valid
         d = info["d"]
-        ref_bar, cos_h, sin_h = info["reference"]
         w = np.where(valid[:, :, None], np.asarray(cotangent, dtype=float), 0.0)
-        batch, steps = d.shape[:2]
-        g = np.zeros((batch, steps, d.shape[2]))
-        for index, (loop, hist) in enumerate(zip(self.loops, info["states"])):
-            sign = 1.0 if index == 0 else -1.0           # delta y = x_ref - x_mod
-            n_s = hist.shape[2]
-            m = n_s + d.shape[2]
-            probe = 1j * _COMPLEX_STEP * np.eye(m)
-            lam = np.zeros((batch, n_s))
-            rows = np.repeat(np.arange(batch), m)
-            for k in range(steps - 1, -1, -1):
-                z = (np.concatenate([hist[:, k], d[:, k]], axis=1)[:, None, :] + probe).reshape(-1, m)
-                with np.errstate(all="ignore"):
-                    s_next, _, _ = loop_step(loop, z[:, :n_s], z[:, n_s:], ref_bar[rows, k],
-                                             cos_h[rows, k], sin_h[rows, k])
-                jac = s_next.imag.reshape(batch, m, n_s) / _COMPLEX_STEP
-                jac = np.where(valid[:, k, None, None], jac, 0.0)   # no NaN from beyond the prefix
-                cot = np.einsum("bjo,bo->bj", jac, lam)
-                lam = cot[:, :n_s]
-                lam[:, :12] += sign * w[:, k]            # x_bar(k) is the output of sample k
-                g[:, k] += cot[:, n_s:]
+        passes = np.concatenate([valid[:, 1:], np.zeros((valid.shape[0], 1), dtype=bool)], axis=1)
+        g = np.zeros(d.shape)
+        for index, (adj, hist) in enumerate(zip(self._adjoints, info["states"])):
+            sign = 1.0 if index == 0 else -1.0
+            run = adj.adjoint_compiled if self.compiled else adj.adjoint_numpy
+            g += run(hist, d, info["reference"], sign * w, passes)
         return np.where(valid[:, :, None], g, 0.0)

@@ -15,10 +15,12 @@ call. The UAS case study is imported only when a pair is built.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import numpy as np
 
+from lftgym.backend import traceable
 from lftgym.envs.pairs import ErrorPair, PairSegment, Scheduling, default_scheduling
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.polylpv import PolyLPV
@@ -58,6 +60,23 @@ def edge_amplitudes(loop, envelope, *, n_freq: int = 400) -> np.ndarray:
         peak = np.maximum(peak, np.abs(G))
     with np.errstate(divide="ignore"):
         return np.min(room[:, None] / peak, axis=0)            # inf: the channel has no effect
+
+
+@functools.lru_cache(maxsize=16)
+def _shared_loop(airspeed: float, dt: float, turbulence, compiled: bool):
+    from lftgym.systems.uas.closed_loop import ClosedLoop
+    return ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence, compiled=compiled)
+
+
+def reference_loop(airspeed: float, dt: float, turbulence, compiled: bool = True):
+    """The nonlinear closed loop, one per ``(airspeed, dt, turbulence, compiled)`` in a process, so
+    that its compiled time loop (:class:`~lftgym.backend.Scan`) is built and compiled once for
+    every pair."""
+    from lftgym.systems.uas.closed_loop import ClosedLoop
+    try:
+        return _shared_loop(float(airspeed), float(dt), turbulence, bool(compiled))
+    except TypeError:                       # an unhashable turbulence description: not shared
+        return ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence, compiled=compiled)
 
 
 def uas_envelope_columns(envelope) -> np.ndarray:
@@ -155,24 +174,30 @@ class UASPair(ErrorPair):
     model : "linear" or PolyLPV
         The EOM model (a PolyLPV with nx = 12, nu = 6 acting on deviations).
     scheduling : callable, optional
-        ``(x_bar, u_bar) -> rho``; default: the deviations named by the PolyLPV's parameters.
+        ``(x_bar, u_bar) -> rho``; default: the deviations named by the PolyLPV's parameters. A
+        backend-generic map (:func:`~lftgym.backend.array_namespace`) is compiled with the
+        model loop; a plain numpy one is called on the host from the compiled loop
+        (:func:`~lftgym.backend.traceable`: slower, and it must be complex-step safe).
     scheduling_bounds : (lower, upper), optional
         Bounds of the model's scheduling vector (the SLTV ranges the IQC analysis is given).
     kind : {"iqc", "eom", "gain"}
     envelope : Envelope, optional
         The envelope H over absolute EOM states and inputs (default
         :func:`lftgym.systems.uas.default_envelope`); it must contain the trim point.
+    compiled : bool
+        Simulate both loops (and the adjoint, :mod:`lftgym.envs.uas_gradients`) compiled where
+        JAX is available (the default), or as the numpy reference.
     """
 
     def __init__(self, *, airspeed: float = 25.0, dt: float = 0.02, turbulence="light",
                  model: str | PolyLPV = "linear", scheduling: Scheduling | None = None,
-                 scheduling_bounds=None, kind: str = "iqc", envelope=None) -> None:
+                 scheduling_bounds=None, kind: str = "iqc", envelope=None, compiled: bool = True) -> None:
         from lftgym.systems.uas.closed_loop import ClosedLoop, linear_eom_step
         from lftgym.systems.uas.eom import INPUT_NAMES, STATE_NAMES
         if kind not in PAIR_KINDS:
             raise ConfigError(f"unknown UAS pair kind {kind!r}; use one of {PAIR_KINDS}")
         self.kind = kind
-        self.reference = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence)
+        self.reference = reference_loop(airspeed, dt, turbulence, compiled)
         self.envelope = uas_default_envelope() if envelope is None else envelope
         self._cols = uas_envelope_columns(self.envelope)
         at_trim = uas_absolute(self.reference, np.zeros(12), np.zeros(6), self._cols)
@@ -194,11 +219,12 @@ class UASPair(ErrorPair):
                                      f"nu={model.nu}")
                 rho = scheduling or default_scheduling(model, STATE_NAMES + INPUT_NAMES)
                 self._rho = rho
-                step = lambda x, u: model.step(x, u, rho(x, u))[0]  # noqa: E731
+                compiled_rho = traceable(rho, "the scheduling map")
+                step = lambda x, u: model.step(x, u, compiled_rho(x, u))[0]  # noqa: E731
             else:
                 raise ConfigError(f"model must be 'linear' or a PolyLPV, got {type(model).__name__}")
             self.model = ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence, eom_step=step,
-                                    linear_subsystems=kind == "iqc")
+                                    linear_subsystems=kind == "iqc", compiled=compiled)
         self._bounds = None
         if scheduling_bounds is not None:
             lo, hi = (np.asarray(b, dtype=float) for b in scheduling_bounds)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lftgym.backend import array_namespace
 from lftgym.errors import ConfigError
 from lftgym.statespace import StateSpace
 
@@ -55,7 +56,7 @@ class Actuators:
 
         The command is first clipped to the position limits; the unsaturated lag is advanced
         exactly, ``p + (1 - e^{-dt/tau}) (command - p)``; the increment is then clipped to
-        ``+-rate_limit * dt`` and the position to the limits.
+        ``+-rate_limit * dt`` and the position to the limits. Backend-generic (numpy or JAX).
 
         Parameters
         ----------
@@ -67,11 +68,12 @@ class Actuators:
         -------
         array, shape broadcast(...) + (4,)
         """
-        target = np.clip(command, self.lower, self.upper)
+        xp = array_namespace(position, command)
+        target = xp.clip(command, self.lower, self.upper)
         gain = -np.expm1(-dt / self.time_constants)
         max_step = self.rate_limits * dt
-        new = position + np.clip(gain * (target - position), -max_step, max_step)
-        return np.clip(new, self.lower, self.upper)
+        new = position + xp.clip(gain * (target - position), -max_step, max_step)
+        return xp.clip(new, self.lower, self.upper)
 
     def linear(self, dt: float | None) -> StateSpace:
         """The unsaturated lags as a state space: inputs the commands, outputs the positions.

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lftgym.backend import array_namespace
 from lftgym.systems.uas.params import AEROSONDE, AerosondeParams
 from lftgym.systems.uas.propulsion import propeller
 
@@ -30,16 +31,17 @@ def wind_to_body(x, wind_ned) -> np.ndarray:
     -------
     array, shape broadcast(...) + (3,)
     """
-    sph, cph = np.sin(x[..., 6]), np.cos(x[..., 6])
-    sth, cth = np.sin(x[..., 7]), np.cos(x[..., 7])
-    sps, cps = np.sin(x[..., 8]), np.cos(x[..., 8])
+    xp = array_namespace(x, wind_ned)
+    sph, cph = xp.sin(x[..., 6]), xp.cos(x[..., 6])
+    sth, cth = xp.sin(x[..., 7]), xp.cos(x[..., 7])
+    sps, cps = xp.sin(x[..., 8]), xp.cos(x[..., 8])
     wn, we, wd = wind_ned[..., 0], wind_ned[..., 1], wind_ned[..., 2]
     # Undo heading, then pitch, then roll.
     w_x1 = wn * cps + we * sps
     w_y1 = -wn * sps + we * cps
     w_xb = w_x1 * cth - wd * sth
     w_z2 = w_x1 * sth + wd * cth
-    return np.stack([w_xb, w_y1 * cph + w_z2 * sph, -w_y1 * sph + w_z2 * cph], axis=-1)
+    return xp.stack([w_xb, w_y1 * cph + w_z2 * sph, -w_y1 * sph + w_z2 * cph], axis=-1)
 
 
 def air_data(x, wind_body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -60,11 +62,12 @@ def air_data(x, wind_body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     -------
     Va, alpha, beta : arrays of the broadcast batch shape.
     """
+    xp = array_namespace(x, wind_body)
     ur = x[..., 3] - wind_body[..., 0]
     vr = x[..., 4] - wind_body[..., 1]
     wr = x[..., 5] - wind_body[..., 2]
-    va = np.sqrt(ur * ur + vr * vr + wr * wr)
-    return va, np.arctan(wr / ur), np.arcsin(vr / va)
+    va = xp.sqrt(ur * ur + vr * vr + wr * wr)
+    return va, xp.arctan(wr / ur), xp.arcsin(vr / va)
 
 
 def lift_drag_coefficients(alpha, params: AerosondeParams = AEROSONDE) -> tuple[np.ndarray, np.ndarray]:
@@ -75,12 +78,13 @@ def lift_drag_coefficients(alpha, params: AerosondeParams = AEROSONDE) -> tuple[
     ``C_D_p + (C_L_0 + C_L_alpha alpha)^2 / (pi e AR)``. ``sign`` is taken of the real part, so the
     functions are complex-step safe.
     """
-    e_minus = np.exp(-params.M * (alpha - params.alpha0))
-    e_plus = np.exp(params.M * (alpha + params.alpha0))
+    xp = array_namespace(alpha)
+    e_minus = xp.exp(-params.M * (alpha - params.alpha0))
+    e_plus = xp.exp(params.M * (alpha + params.alpha0))
     sigma = (1.0 + e_minus + e_plus) / ((1.0 + e_minus) * (1.0 + e_plus))
     cl_lin = params.C_L_0 + params.C_L_alpha * alpha
-    sa = np.sin(alpha)
-    plate = 2.0 * np.sign(np.real(alpha)) * sa * sa * np.cos(alpha)
+    sa = xp.sin(alpha)
+    plate = 2.0 * xp.sign(xp.real(alpha)) * sa * sa * xp.cos(alpha)
     c_lift = cl_lin + sigma * (plate - cl_lin)
     c_drag = params.C_D_p + cl_lin * cl_lin / (np.pi * params.e * params.AR)
     return c_lift, c_drag
@@ -116,6 +120,7 @@ def forces_moments(x, controls, wind_body, params: AerosondeParams = AEROSONDE
     (:func:`~lftgym.systems.uas.propulsion.propeller`), as in mavsim's ``forces_moments``; the
     paper's Section VI uses these as the input u = [F, M] of the EOM.
     """
+    xp = array_namespace(x, controls, wind_body)
     va, alpha, beta = air_data(x, wind_body)
     p, q, r = x[..., 0], x[..., 1], x[..., 2]
     d_e, d_a, d_r = controls[..., 0], controls[..., 1], controls[..., 2]
@@ -129,7 +134,7 @@ def forces_moments(x, controls, wind_body, params: AerosondeParams = AEROSONDE
 
     lift = qbar_s * (c_lift + params.C_L_q * qc + params.C_L_delta_e * d_e)
     drag = qbar_s * (c_drag + params.C_D_q * qc + params.C_D_delta_e * d_e)
-    ca, sa = np.cos(alpha), np.sin(alpha)
+    ca, sa = xp.cos(alpha), xp.sin(alpha)
     thrust, torque = propeller(va, controls[..., 3], params)
 
     fx = sa * lift - ca * drag + thrust
@@ -144,4 +149,4 @@ def forces_moments(x, controls, wind_body, params: AerosondeParams = AEROSONDE
                                 + params.C_m_delta_e * d_e)
     mz = qbar_sb * (params.C_n_0 + params.C_n_beta * beta + params.C_n_p * pb + params.C_n_r * rb
                     + params.C_n_delta_a * d_a + params.C_n_delta_r * d_r)
-    return np.stack([fx, fy, fz], axis=-1), np.stack([mx, my, mz], axis=-1)
+    return xp.stack([fx, fy, fz], axis=-1), xp.stack([mx, my, mz], axis=-1)

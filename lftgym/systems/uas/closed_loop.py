@@ -56,6 +56,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from lftgym._checks import as_finite_array
+from lftgym.backend import Scan, array_namespace, set_last
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.integrate import rk4_step
 from lftgym.linearize import jacobian
@@ -201,6 +202,9 @@ class ClosedLoop:
         linearisations at trim (the Dryden filters, sensors and controller are linear already).
     actuators : Actuators, optional
     sensors : SensorNoise, optional
+    compiled : bool
+        Run :meth:`advance` compiled (JAX) where available (the default), or as the numpy
+        reference loop; both run :meth:`sample`, and the tests hold them to each other.
 
     Attributes
     ----------
@@ -210,7 +214,7 @@ class ClosedLoop:
     def __init__(self, *, airspeed: float = 25.0, dt: float = 0.02, turbulence="light",
                  controller: TrackingController | None = None, eom_step: EomStep | None = None,
                  linear_subsystems: bool = False, actuators: Actuators | None = None,
-                 sensors: SensorNoise | None = None) -> None:
+                 sensors: SensorNoise | None = None, compiled: bool = True) -> None:
         if not (np.isfinite(dt) and dt > 0):
             raise ConfigError(f"the sample time dt must be positive (s), got {dt!r}")
         self.dt = float(dt)
@@ -238,6 +242,8 @@ class ClosedLoop:
         self._Wrot = jacobian(lambda w: wind_to_body(self.trim.x, w), np.zeros(3))
         act = self.actuators.linear(self.dt)
         self._Aa, self._Ba = act.A, act.B
+        #: the time loop over :meth:`sample`: compiled where JAX is available and the models trace
+        self._scan = Scan(self.sample, name="the UAS closed loop", compiled=compiled)
 
     # ----------------------------------------------------------------- building blocks
     def _nonlinear_eom_step(self, x_bar: np.ndarray, u_bar: np.ndarray) -> np.ndarray:
@@ -252,7 +258,7 @@ class ClosedLoop:
                     + wind_body @ self._Fw.T)
         x = x_bar + self.trim.x
         force, moment = forces_moments(x, positions, wind_to_body(x, wind_ned) + gust)
-        return np.concatenate([force, moment], axis=-1) - self.trim.u
+        return array_namespace(force).concatenate([force, moment], axis=-1) - self.trim.u
 
     def _actuate(self, positions, command) -> np.ndarray:
         if self.linear_subsystems:
@@ -260,14 +266,14 @@ class ClosedLoop:
         return self.actuators.step(positions, command, self.dt)
 
     @staticmethod
-    def _to_path_frame(e: np.ndarray, cos_h, sin_h, *, wrap: bool = True) -> np.ndarray:
-        """Rotate the north/east entries (9, 10) of errors into the path frame (in place); wrap psi (8)."""
+    def _to_path_frame(e, cos_h, sin_h, *, wrap: bool = True):
+        """Rotate the north/east entries (9, 10) of errors into the path frame (in place on a numpy
+        array, :func:`~lftgym.backend.set_last`); wrap psi (8)."""
         if wrap:
-            e[..., 8] = _wrap_angle(e[..., 8])
+            e = set_last(e, 8, _wrap_angle(e[..., 8]))
         dn, de = e[..., 9].copy(), e[..., 10]
-        e[..., 9] = cos_h * dn + sin_h * de
-        e[..., 10] = -sin_h * dn + cos_h * de
-        return e
+        e = set_last(e, 9, cos_h * dn + sin_h * de)
+        return set_last(e, 10, -sin_h * dn + cos_h * de)
 
     # ----------------------------------------------------------------- public API
     def trim_state(self, time) -> np.ndarray:
@@ -315,7 +321,7 @@ class ClosedLoop:
 
     def step(self, x_bar, act, ctrl, eta, *, ref_bar, cos_h, sin_h, noise_path, wind, drive):
         """One sample of the loop for a batch (steps 1-5 of the module docstring; the body of
-        :meth:`advance`, complex-step safe).
+        :meth:`sample`; complex-step safe and backend-generic: numpy or JAX arrays).
 
         Parameters
         ----------
@@ -336,7 +342,7 @@ class ClosedLoop:
         """
         err = self._to_path_frame(x_bar - ref_bar, cos_h, sin_h)
         measured = err + noise_path
-        measured[:, 8] = _wrap_angle(measured[:, 8])
+        measured = set_last(measured, 8, _wrap_angle(measured[..., 8]))
         ctrl_next, command = self.controller.step(ctrl, measured)
         act_next = self._actuate(act, command)
         u_bar = self._forces(x_bar, act_next, wind, eta @ self._Cw.T)
@@ -394,36 +400,38 @@ class ClosedLoop:
         noise_path = self._to_path_frame(physical_noise.copy(), cos_h, sin_h, wrap=False)
         drive = turb @ self._Bw.T
 
-        x_bar, act, ctrl, eta = state.x_bar, state.actuators, state.controller, state.dryden
-        diverged = state.diverged.copy()
-        xs = np.empty((batch, steps, 12))
-        us = np.empty((batch, steps, 6))
-        errs = np.empty((batch, steps, 12))
-        acts = np.empty((batch, steps, 4))
-        alive = np.empty((batch, steps), dtype=bool)
-        with np.errstate(all="ignore"):
-            for j in range(steps):
-                alive[:, j] = ~diverged
-                (x_next, act_next, ctrl_next, eta_next), u_bar, err = self.step(
-                    x_bar, act, ctrl, eta, ref_bar=ref_bar[:, j], cos_h=cos_h[:, j], sin_h=sin_h[:, j],
-                    noise_path=noise_path[:, j], wind=wind[:, j], drive=drive[:, j])
-                xs[:, j], us[:, j], errs[:, j], acts[:, j] = x_bar, u_bar, err, act_next
-                bad = ~np.all(np.isfinite(x_next) & (np.abs(x_next) < DIVERGENCE_LIMITS), axis=1)
-                bad |= ~np.all(np.isfinite(u_bar), axis=1)
-                if bad.any() or diverged.any():
-                    diverged |= bad
-                    keep = diverged[:, None]
-                    x_next = np.where(keep, x_bar, x_next)
-                    act_next = np.where(keep, act, act_next)
-                    ctrl_next = np.where(keep, ctrl, ctrl_next)
-                    eta_next = np.where(keep, eta, eta_next)
-                    us[:, j] = np.where(np.isfinite(u_bar), u_bar, 0.0)
-                x_bar, act, ctrl, eta = x_next, act_next, ctrl_next, eta_next
+        carry = (state.x_bar, state.actuators, state.controller, state.dryden, state.diverged)
+        inputs = (ref_bar, cos_h, sin_h, noise_path, wind, drive)
+        (x_bar, act, ctrl, eta, diverged), (xs, us, errs, acts, alive) = self._scan(carry, inputs)
         d = np.concatenate([wind, turb, noise], axis=2)
         new_state = LoopState(x_bar=x_bar, actuators=act, controller=ctrl, dryden=eta,
                               reference=ref_state, step=state.step + steps, diverged=diverged)
         return new_state, Segment(x_bar=xs, u_bar=us, tracking_error=errs, d=d, actuators=acts,
                                   reference=ref_seg, diverged=diverged.copy(), alive=alive)
+
+    def sample(self, carry: tuple, inputs: tuple) -> tuple[tuple, tuple]:
+        """:meth:`step` with the divergence rule: the body of :meth:`advance`'s time loop.
+
+        ``carry = (x_bar, actuators, controller, dryden, diverged)`` (batch, .); ``inputs`` one
+        sample of ``(ref_bar, cos_h, sin_h, noise_path, wind, drive)`` (see :meth:`step`). A row
+        whose next state leaves :data:`DIVERGENCE_LIMITS` or whose ``u_bar`` is not finite is
+        marked diverged and frozen from there on. Returns the next carry and the sample's
+        ``(x_bar, u_bar, tracking_error, actuators applied, alive)``; backend-generic (the numpy
+        loop and the compiled ``lax.scan`` both run it: :mod:`lftgym.backend`).
+        """
+        x_bar, act, ctrl, eta, diverged = carry
+        ref_bar, cos_h, sin_h, noise_path, wind, drive = inputs
+        xp = array_namespace(x_bar, ref_bar)
+        (x_next, act_next, ctrl_next, eta_next), u_bar, err = self.step(
+            x_bar, act, ctrl, eta, ref_bar=ref_bar, cos_h=cos_h, sin_h=sin_h, noise_path=noise_path,
+            wind=wind, drive=drive)
+        bad = ~xp.all(xp.isfinite(x_next) & (xp.abs(x_next) < DIVERGENCE_LIMITS), axis=1)
+        bad = bad | ~xp.all(xp.isfinite(u_bar), axis=1)
+        now = diverged | bad
+        keep = now[:, None]
+        following = (xp.where(keep, x_bar, x_next), xp.where(keep, act, act_next),
+                     xp.where(keep, ctrl, ctrl_next), xp.where(keep, eta, eta_next), now)
+        return following, (x_bar, xp.where(xp.isfinite(u_bar), u_bar, 0.0), err, act_next, ~diverged)
 
     def simulate(self, *, x0_bar=None, steady_wind, fpa_points, heading_points, duration: float,
                  seed: int | None = None, interpolation: str = "linear") -> Flight:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lftgym.backend import array_namespace
 from lftgym.errors import ShapeError
 from lftgym.system import NonlinearSystem
 from lftgym.systems.uas.params import AEROSONDE, AerosondeParams
@@ -23,7 +24,7 @@ def eom_derivative(x, u, params: AerosondeParams = AEROSONDE) -> np.ndarray:
     """State derivative of the 6-DOF rigid body, vectorised over any leading batch shape.
 
     Written only with ``sin``, ``cos``, products and quotients, so complex-step differentiation
-    is exact; no input checks (this is the hot function of every simulation; validated entry
+    is exact; backend-generic (numpy or JAX arrays, :func:`~lftgym.backend.array_namespace`); no input checks (this is the hot function of every simulation; validated entry
     points are :func:`eom` and :func:`lftgym.systems.uas.trim.trim`).
 
     Parameters
@@ -45,11 +46,12 @@ def eom_derivative(x, u, params: AerosondeParams = AEROSONDE) -> np.ndarray:
     Beard & McLain, *Small Unmanned Aircraft*, chapter 3 (eqs. (3.14)-(3.17)); the paper's
     eq. (3) with x = [omega, v, lambda, p] and u = [F, M] (Section VI).
     """
+    xp = array_namespace(x, u)
     p, q, r = x[..., 0], x[..., 1], x[..., 2]
     vu, vv, vw = x[..., 3], x[..., 4], x[..., 5]
-    sph, cph = np.sin(x[..., 6]), np.cos(x[..., 6])
-    sth, cth = np.sin(x[..., 7]), np.cos(x[..., 7])
-    sps, cps = np.sin(x[..., 8]), np.cos(x[..., 8])
+    sph, cph = xp.sin(x[..., 6]), xp.cos(x[..., 6])
+    sth, cth = xp.sin(x[..., 7]), xp.cos(x[..., 7])
+    sps, cps = xp.sin(x[..., 8]), xp.cos(x[..., 8])
     ell, m_y, n_z = u[..., 3], u[..., 4], u[..., 5]
     _, g1, g2, g3, g4, g5, g6, g7, g8 = params.inertia_gammas
     inv_m, grav = 1.0 / params.mass, params.gravity
@@ -77,7 +79,7 @@ def eom_derivative(x, u, params: AerosondeParams = AEROSONDE) -> np.ndarray:
     dpn = u_lvl * cps - v_mid * sps
     dpe = u_lvl * sps + v_mid * cps
     dpd = -vu * sth + w_mid * cth
-    return np.stack([dp, dq, dr, du, dv, dw, dphi, dtheta, dpsi, dpn, dpe, dpd], axis=-1)
+    return xp.stack([dp, dq, dr, du, dv, dw, dphi, dtheta, dpsi, dpn, dpe, dpd], axis=-1)
 
 
 def eom(params: AerosondeParams = AEROSONDE) -> NonlinearSystem:

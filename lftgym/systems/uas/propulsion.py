@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lftgym.backend import array_namespace
 from lftgym.systems.uas.params import AEROSONDE, AerosondeParams
 
 
@@ -44,7 +45,7 @@ def propeller(airspeed, throttle, params: AerosondeParams = AEROSONDE) -> tuple[
     b = (params.C_Q1 * rho * dia**4 / two_pi) * va + params.KQ * params.KV / params.R_motor
     v_in = params.V_max * throttle
     c = (params.C_Q2 * rho * dia**3) * va * va + params.KQ * (params.i0 - v_in / params.R_motor)
-    omega = (np.sqrt(b * b - 4.0 * a * c) - b) / (2.0 * a)
+    omega = (array_namespace(va, throttle).sqrt(b * b - 4.0 * a * c) - b) / (2.0 * a)
     j = two_pi * va / (omega * dia)
     n2 = rho * (omega / two_pi) ** 2 * dia**4
     thrust = n2 * ((params.C_T2 * j + params.C_T1) * j + params.C_T0)
