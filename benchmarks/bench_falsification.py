@@ -12,7 +12,12 @@ of it (``adjoint/sim``: the gradient less its forward run), with the ratios nump
 the figures, which are the best of ``--repeats`` calls. Inputs are small random ones (every run
 stays in H, so the figures are those of full runs).
 
-Usage: ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_falsification.py [--batch 64] [--repeats 2]``
+Then, on the compiled ``gain`` env, the power iteration (``agents.make("power")``, stopping rule
+off: ``tol=0``) over ``--power-budget`` simulations with one iterate and with ``--starts``
+iterates advanced together: wall seconds of the search and per simulation (after a warm-up
+search that compiles the shapes).
+
+Usage: ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_falsification.py [--batch 64] [--repeats 3]``
 (``--kinds gain`` for one pair; the numpy adjoints take about half a minute each).
 """
 
@@ -23,18 +28,10 @@ import time
 
 import numpy as np
 
+import agents
+from bench_gradients import best_time
 from lftgym.envs import ErrorGain
 from lftgym.envs.gradients import evaluate_gradient, simulate
-
-
-def best_time(fn, repeats: int) -> float:
-    """Fastest of ``repeats`` calls of ``fn`` (seconds)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def costs(env: ErrorGain, batch: int, repeats: int, numpy_repeats: int) -> dict[str, float]:
@@ -66,6 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="calls per figure on the compiled path")
     parser.add_argument("--numpy-repeats", type=int, default=1, help="calls per figure on the numpy path")
     parser.add_argument("--kinds", nargs="+", default=["iqc", "eom", "gain"])
+    parser.add_argument("--power-budget", type=int, default=120)
+    parser.add_argument("--starts", type=int, default=8)
     args = parser.parse_args(argv)
     print(f"{'pair':5s} {'path':9s} {'s/sim b=1':>10s} {f's/sim b={args.batch}':>11s} {'s/gradient':>11s} "
           f"{'grad/sim':>9s} {'adjoint/sim':>12s} {'first calls s':>14s}")
@@ -81,6 +80,22 @@ def main(argv: list[str] | None = None) -> None:
         n, f = rows["numpy"], rows["compiled"]
         print(f"{kind:5s} {'ratio':9s} {n['sim1'] / f['sim1']:9.1f}x {n['simB'] / f['simB']:10.1f}x "
               f"{n['grad'] / f['grad']:10.1f}x", flush=True)
+    power_search(args.power_budget, args.starts)
+
+
+def power_search(budget: int, starts: int) -> None:
+    """Wall time of a power search of ``budget`` simulations with 1 and ``starts`` iterates."""
+    env = ErrorGain(kind="gain", n_segments=12, segment_steps=250)
+    print(f"\npower iteration on the compiled gain env, {budget} simulations, stopping rule off")
+    print(f"{'starts':>6s} {'wall s':>8s} {'s/sim':>8s} {'simulations':>12s} {'best':>8s}")
+    for k in (1, starts):
+        agent = agents.make("power", starts=k, tol=0.0)
+        agent.run(env, budget, seed=1)                     # warm-up: compiles this block's shapes
+        start = time.perf_counter()
+        result = agent.run(env, budget, seed=0)
+        wall = time.perf_counter() - start
+        print(f"{k:6d} {wall:8.2f} {wall / result.n_simulations:8.4f} {result.n_simulations:12d} "
+              f"{result.best_objective:8.4f}", flush=True)
 
 
 if __name__ == "__main__":

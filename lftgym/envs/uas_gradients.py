@@ -29,8 +29,11 @@ import numpy as np
 from lftgym.backend import Scan, array_namespace, bucket, jax_module, pad_rows
 from lftgym.envs.pairs import PairTrajectory
 
-#: simulations one forward run plus its adjoint are charged on each path (see UASAdjoint)
+#: simulations one forward run plus its adjoint are charged on the numpy path: the largest
+#: ``grad/evaluate`` of ``benchmarks/bench_gradients.py --problems uas --batch 1 8`` (1.8-1.9 at
+#: batch 1, 5.2-9.0 at batch 8 in two runs on the shared development machine), rounded up
 NUMPY_GRADIENT_COST = 10
+#: the same on the compiled path (4.41 at batch 1, 2.96 at batch 8, OPENBLAS_NUM_THREADS=1), rounded up
 COMPILED_GRADIENT_COST = 5
 
 
@@ -168,10 +171,8 @@ class UASAdjoint:
     compiled : bool
         Whether the compiled path runs (both loops compiled), else the numpy reference.
     gradient_cost : int
-        Simulations one forward run plus its adjoint are charged (:data:`COMPILED_GRADIENT_COST`
-        or :data:`NUMPY_GRADIENT_COST`), each the largest of the measured ``grad/evaluate`` of
-        ``benchmarks/bench_gradients.py --problems uas --batch 1 8``, rounded up: numpy 1.8-1.9
-        (batch 1) and 5.2-9.0 (batch 8) in two runs; compiled: see the README of benchmarks.
+        Simulations one forward run plus its adjoint are charged on the path that runs:
+        :data:`COMPILED_GRADIENT_COST` or :data:`NUMPY_GRADIENT_COST` (measured, see there).
     """
 
     linear = False

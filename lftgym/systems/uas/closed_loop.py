@@ -46,6 +46,13 @@ discrete signal ``d`` held over each sample of a continuous-time channel has ``|
 as its L2 norm, so the turbulence channels' gains approach those of the continuous filters.
 Three driving channels as in the paper (whose d had 3 + 3 + 7 channels); stationary gust variances
 within 1 % of ``sigma^2`` at ``dt = 0.02``.
+
+Two backends, one model: steps 1-5 (:meth:`ClosedLoop.step`, with the divergence rule in
+:meth:`ClosedLoop.sample`) and the physics they call are written against the array namespace of
+their arguments (:mod:`lftgym.backend`), so :meth:`ClosedLoop.advance` runs them either as the
+batched numpy loop (the reference, complex-step safe) or compiled, as one jitted ``lax.scan``
+(the default where JAX is installed); ``tests/test_compiled.py`` holds the two to each other.
+The reference histories, noise and disturbance scaling are computed in numpy on both paths.
 """
 
 from __future__ import annotations
@@ -425,7 +432,7 @@ class ClosedLoop:
         (x_next, act_next, ctrl_next, eta_next), u_bar, err = self.step(
             x_bar, act, ctrl, eta, ref_bar=ref_bar, cos_h=cos_h, sin_h=sin_h, noise_path=noise_path,
             wind=wind, drive=drive)
-        bad = ~xp.all(xp.isfinite(x_next) & (xp.abs(x_next) < DIVERGENCE_LIMITS), axis=1)
+        bad = ~xp.all(xp.abs(x_next) < DIVERGENCE_LIMITS, axis=1)       # False for NaN and inf too
         bad = bad | ~xp.all(xp.isfinite(u_bar), axis=1)
         now = diverged | bad
         keep = now[:, None]
