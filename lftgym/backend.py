@@ -31,13 +31,41 @@ BACKEND_VARIABLE = "LFTGYM_BACKEND"
 #: ``~/.cache/lftgym/jax``; ``LFTGYM_JAX_CACHE=`` (empty) turns the cache off)
 CACHE_VARIABLE = "LFTGYM_JAX_CACHE"
 
+#: XLA's CPU compiler options for every compiled loop: its legacy loop emitters compile a UAS
+#: loop in about half the time of the default (new) fusion emitters and run it as fast
+#: (``benchmarks/bench_compile.py``)
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+#: while loops that touch at most this many bytes are compiled by XLA's CPU backend as one
+#: native function instead of one runtime dispatch per kernel and sample (the default is 1 kB):
+#: several times faster at small batches, slower at large ones (``benchmarks/bench_compile.py``)
+SMALL_LOOP_BYTES = 32 * 2**20
+_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+
+
+def _set_xla_flags() -> None:
+    """Add the small-loop option to ``XLA_FLAGS`` (read by XLA when its CPU backend starts), unless
+    the user set backend options of their own; one log line where it cannot take effect."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "--xla_backend_extra_options" in flags:
+        log.info("XLA_FLAGS sets --xla_backend_extra_options: the compiled loops keep those options "
+                 "(without %s=%d they run slower at small batches)", _SMALL_LOOP_OPTION, SMALL_LOOP_BYTES)
+        return
+    if "jax" in sys.modules:
+        from jax._src import xla_bridge
+        if xla_bridge.backends_are_initialized():
+            log.info("JAX started before lftgym configured it: the compiled loops run without %s "
+                     "(slower at small batches)", _SMALL_LOOP_OPTION)
+            return
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_extra_options={_SMALL_LOOP_OPTION}={SMALL_LOOP_BYTES}".strip()
+
 
 @functools.cache
 def jax_module() -> ModuleType | None:
-    """The ``jax`` module with x64 enabled and the persistent compilation cache set, or None
-    (numpy only; logged once).
+    """The ``jax`` module with x64 enabled, XLA's CPU options set and the persistent compilation
+    cache set, or None (numpy only; logged once).
 
-    The cache keeps compiled loops between processes (a UAS loop compiles in a few seconds, loads
+    The cache keeps compiled loops between processes (a UAS loop compiles in about a second, loads
     from the cache in a fraction of one).
     """
     if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
@@ -48,6 +76,7 @@ def jax_module() -> ModuleType | None:
     except ImportError as exc:
         log.info("JAX is not importable (%s): the simulators run as numpy, without the compiled path", exc)
         return None
+    _set_xla_flags()
     jax.config.update("jax_enable_x64", True)
     folder = os.environ.get(CACHE_VARIABLE, os.path.join(os.path.expanduser("~"), ".cache", "lftgym", "jax"))
     if folder:
@@ -74,6 +103,27 @@ def array_namespace(*arrays) -> ModuleType:
     return np
 
 
+#: the most operands XLA's CPU compiler fuses into one concatenate (more: one kernel per operand)
+_FUSED_CONCATENATE = 8
+
+
+def stack_last(columns) -> np.ndarray:
+    """``stack(columns, axis=-1)`` of same-shaped arrays, in a form XLA compiles to one kernel.
+
+    On numpy arrays ``np.stack``. On JAX arrays, XLA's CPU compiler leaves a concatenate of more
+    than :data:`_FUSED_CONCATENATE` operands unfused (each operand then runs as a kernel of its
+    own): groups of at most that many are stacked, zero-padded to the full width and summed
+    (exact: ``x + 0 = x``), which fuses.
+    """
+    xp = array_namespace(*columns)
+    n, step = len(columns), _FUSED_CONCATENATE
+    if xp is np or n <= step:
+        return xp.stack(columns, axis=-1)
+    lead = ((0, 0),) * columns[0].ndim
+    return sum(xp.pad(xp.stack(columns[i:i + step], axis=-1), lead + ((i, max(n - i - step, 0)),))
+               for i in range(0, n, step))
+
+
 def set_last(a, index: int, value):
     """``a`` with ``a[..., index] = value``: in place on numpy arrays (the reference path's
     behaviour), functional on JAX arrays."""
@@ -84,13 +134,13 @@ def set_last(a, index: int, value):
     return jnp.where(jnp.arange(a.shape[-1]) == index, jnp.expand_dims(value, -1), a)
 
 
-def numpy_scan(f, carry, inputs: tuple):
+def numpy_scan(f, carry, inputs: tuple, *, reverse: bool = False):
     """The time loop ``carry, out = f(carry, inputs[:, j])`` over axis 1 of ``inputs`` (arrays
-    (batch, steps, ...)), as a numpy loop: the reference path. Returns the last carry and the
-    outputs stacked along axis 1."""
+    (batch, steps, ...)), as a numpy loop (``reverse``: from the last sample to the first): the
+    reference path. Returns the last carry and the outputs stacked along axis 1."""
     steps = inputs[0].shape[1]
     outs = None
-    for j in range(steps):
+    for j in (range(steps - 1, -1, -1) if reverse else range(steps)):
         carry, out = f(carry, tuple(a[:, j] for a in inputs))
         if outs is None:
             outs = tuple(np.empty((o.shape[0], steps) + o.shape[1:], dtype=o.dtype) for o in out)
@@ -99,28 +149,52 @@ def numpy_scan(f, carry, inputs: tuple):
     return carry, outs
 
 
-def bucket(batch: int) -> int:
-    """The batch size a compiled loop runs at: the next power of two (so that a search whose
-    batches shrink compiles a few shapes, not one per size)."""
-    return 1 << max(int(batch) - 1, 0).bit_length()
+def bucket(size: int, base: int = 2, smallest: int = 1) -> int:
+    """The size a compiled loop is built for: the next power of ``base``, at least ``smallest`` (so
+    that calls of many sizes share a few compiled shapes)."""
+    size, shape = max(int(size), smallest), 1
+    while shape < size:
+        shape *= base
+    return shape
 
 
-def pad_rows(tree, rows: int):
-    """Every array of a tuple tree with its first axis padded to ``rows`` by repeating row 0."""
+#: the shortest time axis a loop is compiled for (shorter segments share it: the number of
+#: samples run is an argument of the compiled loop, not part of its shape)
+MIN_STEPS = 32
+#: batch sizes share compiled loops up to the next power of this (padded rows are not computed)
+ROWS_BASE = 4
+
+
+def pad_to(tree, rows: int, steps: int | None = None):
+    """Every array of a tuple tree padded with zeros to ``rows`` on its first axis and, with
+    ``steps``, to ``steps`` on its second (the compiled loops never read the padding)."""
     if isinstance(tree, tuple):
-        return tuple(pad_rows(a, rows) for a in tree)
+        return tuple(pad_to(a, rows, steps) for a in tree)
     a = np.asarray(tree)
-    extra = rows - a.shape[0]
-    return a if extra == 0 else np.concatenate([a, np.repeat(a[:1], extra, axis=0)])
+    shape = (rows,) + a.shape[1:]
+    if steps is not None and a.ndim > 1:
+        shape = shape[:1] + (steps,) + shape[2:]
+    if shape == a.shape:
+        return a
+    out = np.zeros(shape, a.dtype)
+    out[tuple(slice(0, n) for n in a.shape)] = a
+    return out
 
 
 class Scan:
-    """The time loop of :func:`numpy_scan`, compiled: one jitted ``jax.lax.scan`` over ``f``.
+    """The time loop of :func:`numpy_scan`, compiled: one jitted loop over the rows, each row's
+    time loop a ``jax.lax.fori_loop`` over ``f`` at batch 1.
 
-    Built once (per loop or model: ``f`` is a bound method whose constants are traced in), then
-    compiled by JAX once per :func:`bucket` of the batch size and number of steps. Where JAX is
-    not available, or ``f`` does not trace (a user model written in plain numpy), it runs
-    :func:`numpy_scan` instead, saying so in one log line. Inputs and outputs are numpy arrays.
+    Row by row because XLA's CPU compiler turns ``f`` at batch 1 into straight-line code that
+    shares every common subexpression between the state's components, while at a larger batch
+    its fused kernels recompute them for each component: per row and sample, batch 1 is the
+    fastest (``benchmarks/bench_falsification.py``). Built once (per loop or model: ``f`` is a
+    bound method whose constants are traced in), then compiled by JAX once per :func:`bucket` of
+    the batch size (powers of :data:`ROWS_BASE`) and of the number of steps (powers of two, at
+    least :data:`MIN_STEPS`); the numbers of rows and steps run are arguments of the compiled
+    loop, so the padding costs memory, not time. Where JAX is not available, or ``f`` does not
+    trace (a user model written in plain numpy), it runs :func:`numpy_scan` instead, saying so in
+    one log line. Inputs and outputs are numpy arrays.
 
     Parameters
     ----------
@@ -131,39 +205,63 @@ class Scan:
         What ``f`` simulates, for the log line.
     compiled : bool
         False: always the numpy loop.
+    reverse : bool
+        Run from the last sample to the first (an adjoint's recursion).
     """
 
-    def __init__(self, f, *, name: str, compiled: bool = True) -> None:
-        self.f, self.name = f, name
+    def __init__(self, f, *, name: str, compiled: bool = True, reverse: bool = False) -> None:
+        self.f, self.name, self.reverse = f, name, reverse
         jax = jax_module() if compiled else None
-        self._jitted = None if jax is None else jax.jit(self._scan)
+        self._jitted = None if jax is None else jax.jit(self._loop, compiler_options=COMPILER_OPTIONS)
 
     @property
     def compiled(self) -> bool:
         """Whether calls run compiled (False after a failed trace)."""
         return self._jitted is not None
 
-    def _scan(self, carry, inputs):
+    def _loop(self, carry, inputs, steps, rows):
         jax = jax_module()
-        swap = lambda a: jax.numpy.swapaxes(a, 0, 1)  # noqa: E731  (time-major inside the scan)
-        carry, outs = jax.lax.scan(self.f, carry, tuple(swap(a) for a in inputs))
-        return carry, tuple(swap(o) for o in outs)
+        lax, jnp = jax.lax, jax.numpy
+        length = inputs[0].shape[1]
+        spec = jax.eval_shape(self.f, tuple(c[:1] for c in carry), tuple(a[:1, 0] for a in inputs))[1]
+
+        def one_row(r, state):
+            carry, outs = state
+            row_carry = tuple(lax.dynamic_slice_in_dim(c, r, 1) for c in carry)
+            series = tuple(lax.dynamic_index_in_dim(a, r, keepdims=False) for a in inputs)  # (length, ...)
+
+            def sample(i, state):
+                c, o = state
+                j = steps - 1 - i if self.reverse else i
+                c, out = self.f(c, tuple(lax.dynamic_slice_in_dim(a, j, 1) for a in series))
+                return c, tuple(lax.dynamic_update_slice_in_dim(b, x, j, 0) for b, x in zip(o, out))
+
+            row_outs = tuple(jnp.zeros((length,) + s.shape[1:], s.dtype) for s in spec)
+            row_carry, row_outs = lax.fori_loop(0, steps, sample, (row_carry, row_outs))
+            return (tuple(lax.dynamic_update_slice_in_dim(c, x, r, 0) for c, x in zip(carry, row_carry)),
+                    tuple(lax.dynamic_update_index_in_dim(b, x, r, 0) for b, x in zip(outs, row_outs)))
+
+        outs = tuple(jnp.zeros((carry[0].shape[0], length) + s.shape[1:], s.dtype) for s in spec)
+        return lax.fori_loop(0, rows, one_row, (tuple(carry), outs))
 
     def __call__(self, carry: tuple, inputs: tuple):
         if self._jitted is not None:
             jax = jax_module()
-            batch = np.shape(carry[0])[0]
-            rows = bucket(batch)
+            batch, steps = np.shape(inputs[0])[:2]
+            rows = bucket(batch, ROWS_BASE)
             try:
-                result = self._jitted(pad_rows(tuple(carry), rows), pad_rows(tuple(inputs), rows))
+                carry_out, outs = self._jitted(pad_to(tuple(carry), rows),
+                                               pad_to(tuple(inputs), rows, bucket(steps, 2, MIN_STEPS)),
+                                               np.int64(steps), np.int64(batch))
             except jax.errors.JAXTypeError as exc:
                 log.info("%s does not trace under JAX (%s): it runs as numpy", self.name,
                          str(exc).splitlines()[0])
                 self._jitted = None
             else:
-                return jax.tree.map(lambda a: np.array(a[:batch]), result)
+                return (tuple(np.array(np.asarray(c)[:batch]) for c in carry_out),   # slices on the host
+                        tuple(np.array(np.asarray(o)[:batch, :steps]) for o in outs))
         with np.errstate(all="ignore"):
-            return numpy_scan(self.f, carry, inputs)
+            return numpy_scan(self.f, carry, inputs, reverse=self.reverse)
 
 
 def traceable(fn, name: str):

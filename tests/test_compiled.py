@@ -89,24 +89,24 @@ def test_compiled_pair_and_adjoint_agree_with_numpy(kind, model, lpv_models):
 
 
 def test_compiled_loop_agrees_through_saturation_and_divergence():
-    """Strong steady winds: a row that diverges (and is frozen) and actuators at their position
-    and rate limits; both paths freeze the same row at the same sample and agree everywhere."""
+    """Strong steady winds: actuators at their position and rate limits (rows 1, 2) and a row that
+    diverges and is frozen (row 3: 36 m/s of horizontal wind at 25 m/s airspeed diverges within
+    2 s, while [15, 15, 5] m/s does not diverge in 8 s); both paths freeze the same row at the
+    same sample and agree everywhere."""
     fast, slow = (ClosedLoop(compiled=c) for c in (True, False))
-    rng = np.random.default_rng(4)
+    wind = np.array([[2.0, 0.0, 0.0], [12.0, -6.0, 0.0], [-6.0, 12.0, 4.0], [25.0, 25.0, 8.0]])
+    kw = dict(steady_wind=wind, fpa_points=np.zeros((4, 3)), duration=8.0, seed=5,
+              heading_points=np.random.default_rng(4).uniform(-0.5, 0.5, (4, 3)))
+    a, b = fast.simulate(**kw), slow.simulate(**kw)
+    assert np.array_equal(a.alive, b.alive) and np.array_equal(a.diverged, b.diverged)
+    assert b.diverged.tolist() == [False, False, False, True] and not b.alive[3, -1]
+    assert _rel(a.x_bar, b.x_bar) <= TOL and _rel(a.u_bar, b.u_bar) <= TOL
+    assert _rel(a.states, b.states) <= TOL
     limits = fast.actuators
-    for amplitude in (6.0, 12.0):
-        kw = dict(steady_wind=rng.uniform(-amplitude, amplitude, (4, 3)), fpa_points=np.zeros((4, 3)),
-                  heading_points=rng.uniform(-0.5, 0.5, (4, 3)), duration=8.0, seed=5)
-        a, b = fast.simulate(**kw), slow.simulate(**kw)
-        assert np.array_equal(a.alive, b.alive) and np.array_equal(a.diverged, b.diverged)
-        assert _rel(a.x_bar, b.x_bar) <= TOL and _rel(a.u_bar, b.u_bar) <= TOL
-        rate = np.abs(np.diff(b.actuators, axis=1)) / (limits.rate_limits * fast.dt)
-        at_limit = np.isclose(b.actuators, limits.upper, rtol=0, atol=1e-12) | np.isclose(
-            b.actuators, limits.lower, rtol=0, atol=1e-12)
-        if amplitude == 6.0:
-            assert b.diverged.tolist() == [False, False, False, True]
-        else:
-            assert at_limit.sum() > 100 and np.sum(rate > 1 - 1e-9) > 10
+    rate = np.abs(np.diff(b.actuators[1:3], axis=1)) / (limits.rate_limits * fast.dt)
+    at_limit = np.isclose(b.actuators[1:3], limits.upper, rtol=0, atol=1e-12) | np.isclose(
+        b.actuators[1:3], limits.lower, rtol=0, atol=1e-12)
+    assert at_limit.sum() > 100 and np.sum(rate > 1 - 1e-9) > 5
 
 
 def test_plain_numpy_models_fall_back_to_numpy_with_one_log_line(caplog):

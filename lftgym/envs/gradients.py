@@ -36,15 +36,16 @@ from lftgym.envs.uas_pair import UASPair
 from lftgym.errors import ConfigError
 
 
-def pair_adjoint(pair):
+def pair_adjoint(pair, segment_steps: int | None = None):
     """The object with the pair's ``simulate``, ``adjoint``, ``linear`` and ``gradient_cost``:
-    the pair itself (LTI, small), :class:`~lftgym.envs.uas_gradients.UASAdjoint` for a UAS pair,
-    None for a pair without an adjoint."""
+    the pair itself (LTI, small), :class:`~lftgym.envs.uas_gradients.UASAdjoint` for a UAS pair
+    (running ``segment_steps`` samples per call, the env's segments), None for a pair without an
+    adjoint."""
     if getattr(pair, "gradient_cost", None) is not None:
         return pair
     if isinstance(pair, UASPair):
         from lftgym.envs.uas_gradients import UASAdjoint
-        return UASAdjoint(pair)
+        return UASAdjoint(pair, segment_steps)
     return None
 
 
@@ -144,7 +145,7 @@ def simulate(env, params, *, seed: int | None = None) -> Trajectory:
     rng = np.random.default_rng(base.noise_seed if seed is None else seed)
     d = base.full_signals(base.signal_history(p))
     with np.errstate(all="ignore"):
-        run = pair_adjoint(base.pair).simulate(d, base._draw_noise(rng))
+        run = pair_adjoint(base.pair, base.segment_steps).simulate(d, base._draw_noise(rng))
         sums = {"error_sq": np.sum(run.dy ** 2, axis=(1, 2)), "input_sq": np.sum(run.d ** 2, axis=(1, 2))}
         objective, _ = base._objective(sums)
     diverged = np.asarray(run.diverged, dtype=bool) | ~np.isfinite(sums["error_sq"])
@@ -160,7 +161,7 @@ def params_adjoint(env, trajectory: Trajectory, cot_dy: np.ndarray,
     """``P'(p)^T (G'(d)^T cot_dy + cot_d)``: cotangents of the output error (batch, N, ny) and of
     the pair's input (batch, N, nd) pulled back to the parameters (batch, param_dim)."""
     base = check_gradients(env)
-    cot = pair_adjoint(base.pair).adjoint(trajectory.pair, cot_dy)
+    cot = pair_adjoint(base.pair, base.segment_steps).adjoint(trajectory.pair, cot_dy)
     if cot_d is not None:
         cot = cot + cot_d
     return params_transpose(base, trajectory.params, cot[..., base._columns])

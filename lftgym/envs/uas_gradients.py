@@ -26,7 +26,7 @@ import weakref
 
 import numpy as np
 
-from lftgym.backend import Scan, array_namespace, bucket, jax_module, pad_rows
+from lftgym.backend import Scan, array_namespace, jax_module
 from lftgym.envs.pairs import PairTrajectory
 
 #: simulations one forward run plus its adjoint are charged on the numpy path: the largest
@@ -80,58 +80,37 @@ def _reference(loop, batch: int, steps: int):
     return seg.state - loop.trim_state(np.arange(steps) * loop.dt), np.cos(heading), np.sin(heading)
 
 
-def _initial(loop, batch: int) -> np.ndarray:
-    state = loop.initial_state(batch)
-    return np.concatenate([state.x_bar, state.actuators, state.controller, state.dryden], axis=1)
-
-
-def _flat_sample(loop, carry, inputs):
-    """:func:`loop_step` as the body of a time loop: keeps the state before the sample."""
-    (s,), (d, ref_bar, cos_h, sin_h) = carry, inputs
-    s_next, x_bar, u_bar = loop_step(loop, s, d, ref_bar, cos_h, sin_h)
-    return (s_next,), (s, x_bar, u_bar)
-
-
 class _LoopAdjoint:
-    """The forward run (states kept) and the compiled reverse recursion of one loop, built once
-    per loop (loops are shared between pairs: :func:`lftgym.envs.uas_pair.reference_loop`)."""
+    """The reverse recursion of one loop: compiled (a reversed :class:`~lftgym.backend.Scan` of
+    per-sample ``jax.vjp``) or by complex step; built once per loop (loops are shared between
+    pairs: :func:`lftgym.envs.uas_pair.reference_loop`)."""
 
     def __init__(self, loop) -> None:
         self.loop = loop
-        self.forward = Scan(lambda c, i: _flat_sample(loop, c, i), name="the UAS closed loop (adjoint run)",
+        self.reverse = Scan(self._sample_vjp, name="the UAS closed loop's adjoint", reverse=True,
                             compiled=loop._scan.compiled)
-        jax = jax_module() if self.forward.compiled else None
-        self.reverse = None if jax is None else jax.jit(self._reverse)
 
-    def _reverse(self, states, d, ref_bar, cos_h, sin_h, w, passes):
-        jax = jax_module()
-        jnp = jax.numpy
-        swap = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
+    def _sample_vjp(self, carry, inputs):
+        """One sample of the reverse recursion (JAX arrays): ``lambda(k)`` from ``lambda(k+1)``."""
+        jnp = jax_module().numpy
+        (lam,), (s, d_k, ref_k, cos_k, sin_k, w_k, pass_k) = carry, inputs
+        _, vjp = jax_module().vjp(lambda s_, d_: loop_step(self.loop, s_, d_, ref_k, cos_k, sin_k)[0], s, d_k)
+        cot_s, cot_d = vjp(lam)
+        cot_s = jnp.where(pass_k[:, None], cot_s, 0.0)
+        return (cot_s.at[:, :12].add(w_k),), (jnp.where(pass_k[:, None], cot_d, 0.0),)
 
-        def body(lam, sample):
-            s, d_k, ref_k, cos_k, sin_k, w_k, pass_k = sample
-            _, vjp = jax.vjp(lambda s_, d_: loop_step(self.loop, s_, d_, ref_k, cos_k, sin_k)[0], s, d_k)
-            cot_s, cot_d = vjp(lam)
-            cot_s = jnp.where(pass_k[:, None], cot_s, 0.0)
-            return cot_s.at[:, :12].add(w_k), jnp.where(pass_k[:, None], cot_d, 0.0)
+    def adjoint_compiled(self, lam, states, d, reference, w, passes):
+        """``(lambda(start), g)`` over one chunk of samples, from ``lambda`` after it."""
+        (lam,), (g,) = self.reverse((lam,), (states, d, *reference, w, passes))
+        return lam, g
 
-        inputs = tuple(swap(a) for a in (states, d, ref_bar, cos_h, sin_h, w, passes))
-        _, g = jax.lax.scan(body, jnp.zeros_like(states[:, 0]), inputs, reverse=True)
-        return swap(g)
-
-    def adjoint_compiled(self, states, d, reference, w, passes) -> np.ndarray:
-        batch = d.shape[0]
-        rows = bucket(batch)
-        args = pad_rows((states, d, *reference, w, passes), rows)
-        return np.array(self.reverse(*args)[:batch])
-
-    def adjoint_numpy(self, states, d, reference, w, passes) -> np.ndarray:
+    def adjoint_numpy(self, lam, states, d, reference, w, passes):
+        """:meth:`adjoint_compiled` by complex-step Jacobians of each sample (the reference)."""
         from lftgym.envs.pairs import _COMPLEX_STEP
         ref_bar, cos_h, sin_h = reference
         batch, steps, n_s = states.shape
         m = n_s + d.shape[2]
         probe = 1j * _COMPLEX_STEP * np.eye(m)
-        lam = np.zeros((batch, n_s))
         rows = np.repeat(np.arange(batch), m)
         g = np.zeros((batch, steps, d.shape[2]))
         for k in range(steps - 1, -1, -1):
@@ -142,10 +121,10 @@ class _LoopAdjoint:
             jac = s_next.imag.reshape(batch, m, n_s) / _COMPLEX_STEP
             jac = np.where(passes[:, k, None, None], jac, 0.0)   # no NaN from beyond the prefix
             cot = np.einsum("bjo,bo->bj", jac, lam)
-            lam = cot[:, :n_s]
+            lam = cot[:, :n_s].copy()
             lam[:, :12] += w[:, k]                      # x_bar(k) is the output of sample k
             g[:, k] = cot[:, n_s:]
-        return g
+        return lam, g
 
 
 _ADJOINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -160,9 +139,16 @@ def _loop_adjoint(loop) -> _LoopAdjoint:
 class UASAdjoint:
     """``simulate`` and ``adjoint`` (the :class:`ErrorPair` protocol's gradient part) of a UASPair.
 
+    The forward run is the pair's own (:meth:`UASPair.advance`'s loops, segment by segment: the
+    same compiled loop as ``env.evaluate``, so a gradient compiles only its reverse recursion),
+    and the reverse recursion runs over the same segments, last first.
+
     Parameters
     ----------
     pair : UASPair
+    segment_steps : int, optional
+        Samples per forward call and reverse call (default the pair's segment length): the env's
+        segment length shares ``evaluate``'s compiled loop.
 
     Attributes
     ----------
@@ -177,37 +163,44 @@ class UASAdjoint:
 
     linear = False
 
-    def __init__(self, pair) -> None:
+    def __init__(self, pair, segment_steps: int | None = None) -> None:
         self.pair = pair
         self.loops = [pair.reference] + ([pair.model] if pair.model is not None else [])
         self._adjoints = [_loop_adjoint(loop) for loop in self.loops]
+        self.segment_steps = int(segment_steps or pair.default_segmentation[1])
 
     @property
     def compiled(self) -> bool:
-        return all(a.reverse is not None and a.forward.compiled for a in self._adjoints)
+        return all(a.reverse.compiled and a.loop._scan.compiled for a in self._adjoints)
 
     @property
     def gradient_cost(self) -> int:
         return COMPILED_GRADIENT_COST if self.compiled else NUMPY_GRADIENT_COST
 
+    def _chunks(self, steps: int) -> list[slice]:
+        return [slice(k, min(k + self.segment_steps, steps)) for k in range(0, steps, self.segment_steps)]
+
     def simulate(self, d: np.ndarray, noise=None) -> PairTrajectory:
-        """Both loops over ``d`` (batch, N, 18), keeping each sample's flat states."""
+        """Both loops over ``d`` (batch, N, 18), keeping each sample's loop states."""
         pair = self.pair
         batch, steps = d.shape[:2]
-        reference = _reference(pair.reference, batch, steps)
-        states, xs, us = [], [], []
-        for loop, adj in zip(self.loops, self._adjoints):
-            _, (hist, x_hist, u_hist) = adj.forward((_initial(loop, batch),), (d, *reference))
-            states.append(hist)
-            xs.append(x_hist)
-            us.append(u_hist)
+        states, xs, us, alive = [], [], [], []
+        for loop in self.loops:
+            state, segs = loop.initial_state(batch), []
+            for chunk in self._chunks(steps):
+                state, seg = pair._run(loop, state, d[:, chunk], chunk.start)
+                segs.append(seg)
+            states.append(np.concatenate([seg.states for seg in segs], axis=1))
+            xs.append(states[-1][..., :12])
+            us.append(np.concatenate([seg.u_bar for seg in segs], axis=1))
+            alive.append(np.concatenate([seg.alive for seg in segs], axis=1))
         with np.errstate(all="ignore"):
-            valid, reason, left = pair.validity(xs, us)
+            valid, reason, left = pair.validity(xs, us, alive)
             dy = xs[0] - xs[1] if len(xs) > 1 else xs[0]
         diverged = np.zeros(batch, dtype=bool)                  # a diverging row has ended instead
         dy = np.where(valid[:, :, None], dy, 0.0)
         return PairTrajectory(np.where(valid[:, :, None], d, 0.0), dy,
-                              {"states": states, "reference": reference, "d": d},
+                              {"states": states, "reference": _reference(pair.reference, batch, steps), "d": d},
                               diverged, left, noise, valid, reason)
 
     def adjoint(self, trajectory: PairTrajectory, cotangent: np.ndarray) -> np.ndarray:
@@ -222,5 +215,9 @@ class UASAdjoint:
         for index, (adj, hist) in enumerate(zip(self._adjoints, info["states"])):
             sign = 1.0 if index == 0 else -1.0
             run = adj.adjoint_compiled if self.compiled else adj.adjoint_numpy
-            g += run(hist, d, info["reference"], sign * w, passes)
+            lam = np.zeros(hist[:, 0].shape)
+            for chunk in reversed(self._chunks(d.shape[1])):
+                lam, part = run(lam, hist[:, chunk], d[:, chunk], tuple(r[:, chunk] for r in info["reference"]),
+                                sign * w[:, chunk], passes[:, chunk])
+                g[:, chunk] += part
         return np.where(valid[:, :, None], g, 0.0)

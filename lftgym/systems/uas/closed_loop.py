@@ -122,7 +122,9 @@ class Segment:
     ``tracking_error`` is the noise-free error ``T_ref(x - x_ref)`` (12, path-frame positions);
     ``d`` the disturbance applied; ``actuators`` the positions applied over ``[k, k+1)``
     (absolute); ``reference`` the reference histories; ``diverged`` (batch,); ``alive``
-    (batch, steps): the samples before the trajectory diverged (after it, its state is frozen).
+    (batch, steps): the samples before the trajectory diverged (after it, its state is frozen);
+    ``states`` (batch, steps, 28): the whole loop state ``[x_bar, actuators, controller, dryden]``
+    before each sample (what an adjoint linearises at; ``x_bar`` is its first 12 columns).
     """
 
     x_bar: np.ndarray
@@ -133,6 +135,7 @@ class Segment:
     reference: ref.ReferenceSegment
     diverged: np.ndarray
     alive: np.ndarray
+    states: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -409,12 +412,12 @@ class ClosedLoop:
 
         carry = (state.x_bar, state.actuators, state.controller, state.dryden, state.diverged)
         inputs = (ref_bar, cos_h, sin_h, noise_path, wind, drive)
-        (x_bar, act, ctrl, eta, diverged), (xs, us, errs, acts, alive) = self._scan(carry, inputs)
+        (x_bar, act, ctrl, eta, diverged), (states, us, errs, acts, alive) = self._scan(carry, inputs)
         d = np.concatenate([wind, turb, noise], axis=2)
         new_state = LoopState(x_bar=x_bar, actuators=act, controller=ctrl, dryden=eta,
                               reference=ref_state, step=state.step + steps, diverged=diverged)
-        return new_state, Segment(x_bar=xs, u_bar=us, tracking_error=errs, d=d, actuators=acts,
-                                  reference=ref_seg, diverged=diverged.copy(), alive=alive)
+        return new_state, Segment(x_bar=states[..., :12], u_bar=us, tracking_error=errs, d=d, actuators=acts,
+                                  reference=ref_seg, diverged=diverged.copy(), alive=alive, states=states)
 
     def sample(self, carry: tuple, inputs: tuple) -> tuple[tuple, tuple]:
         """:meth:`step` with the divergence rule: the body of :meth:`advance`'s time loop.
@@ -423,7 +426,8 @@ class ClosedLoop:
         sample of ``(ref_bar, cos_h, sin_h, noise_path, wind, drive)`` (see :meth:`step`). A row
         whose next state leaves :data:`DIVERGENCE_LIMITS` or whose ``u_bar`` is not finite is
         marked diverged and frozen from there on. Returns the next carry and the sample's
-        ``(x_bar, u_bar, tracking_error, actuators applied, alive)``; backend-generic (the numpy
+        ``(loop state [x_bar, actuators, controller, dryden], u_bar, tracking_error, actuators
+        applied, alive)``; backend-generic (the numpy
         loop and the compiled ``lax.scan`` both run it: :mod:`lftgym.backend`).
         """
         x_bar, act, ctrl, eta, diverged = carry
@@ -438,7 +442,8 @@ class ClosedLoop:
         keep = now[:, None]
         following = (xp.where(keep, x_bar, x_next), xp.where(keep, act, act_next),
                      xp.where(keep, ctrl, ctrl_next), xp.where(keep, eta, eta_next), now)
-        return following, (x_bar, xp.where(xp.isfinite(u_bar), u_bar, 0.0), err, act_next, ~diverged)
+        state = xp.concatenate([x_bar, act, ctrl, eta], axis=1)
+        return following, (state, xp.where(xp.isfinite(u_bar), u_bar, 0.0), err, act_next, ~diverged)
 
     def simulate(self, *, x0_bar=None, steady_wind, fpa_points, heading_points, duration: float,
                  seed: int | None = None, interpolation: str = "linear") -> Flight:

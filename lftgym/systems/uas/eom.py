@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lftgym.backend import array_namespace
+from lftgym.backend import array_namespace, stack_last
 from lftgym.errors import ShapeError
 from lftgym.system import NonlinearSystem
 from lftgym.systems.uas.params import AEROSONDE, AerosondeParams
@@ -79,7 +79,7 @@ def eom_derivative(x, u, params: AerosondeParams = AEROSONDE) -> np.ndarray:
     dpn = u_lvl * cps - v_mid * sps
     dpe = u_lvl * sps + v_mid * cps
     dpd = -vu * sth + w_mid * cth
-    return xp.stack([dp, dq, dr, du, dv, dw, dphi, dtheta, dpsi, dpn, dpe, dpd], axis=-1)
+    return stack_last([dp, dq, dr, du, dv, dw, dphi, dtheta, dpsi, dpn, dpe, dpd])
 
 
 def eom(params: AerosondeParams = AEROSONDE) -> NonlinearSystem:
