@@ -18,8 +18,10 @@ application of ``M`` is a forward run and its adjoint (``gradient_cost`` simulat
 - ``method="power"`` (nonlinear maps, or ``d`` affine in the parameters): the Tierno-Murray-Doyle
   iteration ``a <- (P^T P)^+ P^T G'(P a)^T G(P a)``, rescaled (to the box, or to the previous
   input norm) and projected onto the box, with random restarts when it stalls. ``starts``
-  iterates advance together: one batched forward run and one batched adjoint per iteration, so
-  a search costs about ``1 / starts`` of the wall time of the same simulations run one by one.
+  iterates advance together: one batched forward run and one batched adjoint per iteration. On
+  the compiled UAS path each row costs about what it does alone (its time loop is compiled per
+  row, :class:`lftgym.backend.Scan`), so the batch saves the per-call overhead only:
+  ``benchmarks/bench_falsification.py`` prints the wall time per simulation with 1 and 8 starts.
 
 Stopping rule (both methods; the result's extras say which ended the search): an iterate has
 converged when its Rayleigh quotient (the objective ``J``, whose square is the quotient of

@@ -31,14 +31,14 @@ BACKEND_VARIABLE = "LFTGYM_BACKEND"
 #: ``~/.cache/lftgym/jax``; ``LFTGYM_JAX_CACHE=`` (empty) turns the cache off)
 CACHE_VARIABLE = "LFTGYM_JAX_CACHE"
 
-#: XLA's CPU compiler options for every compiled loop: its legacy loop emitters compile a UAS
-#: loop in about half the time of the default (new) fusion emitters and run it as fast
-#: (``benchmarks/bench_compile.py``)
+#: XLA's CPU compiler options for every compiled loop: its legacy loop emitters compile the UAS
+#: loops in about half the time of the default (new) fusion emitters and run them as fast
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
-#: while loops that touch at most this many bytes are compiled by XLA's CPU backend as one
-#: native function instead of one runtime dispatch per kernel and sample (the default is 1 kB):
-#: several times faster at small batches, slower at large ones (``benchmarks/bench_compile.py``)
+#: while loops that touch fewer bytes are compiled by XLA's CPU backend as one native function
+#: instead of one runtime dispatch per kernel and sample (its default is 1 kB); a row's time loop
+#: (:class:`Scan`) touches about 0.2 MB per 256 samples, so this covers horizons of 30 000
+#: samples per call; on the UAS loops the native loop is 2-5 times faster per sample
 SMALL_LOOP_BYTES = 32 * 2**20
 _SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 
@@ -244,15 +244,24 @@ class Scan:
         outs = tuple(jnp.zeros((carry[0].shape[0], length) + s.shape[1:], s.dtype) for s in spec)
         return lax.fori_loop(0, rows, one_row, (tuple(carry), outs))
 
+    def _arguments(self, carry: tuple, inputs: tuple) -> tuple:
+        """The compiled loop's arguments: carry and inputs padded to their buckets, the counts."""
+        batch, steps = np.shape(inputs[0])[:2]
+        rows = bucket(batch, ROWS_BASE)
+        return (pad_to(tuple(carry), rows), pad_to(tuple(inputs), rows, bucket(steps, 2, MIN_STEPS)),
+                np.int64(steps), np.int64(batch))
+
+    def lower(self, carry: tuple, inputs: tuple):
+        """The compiled loop for these arguments' buckets, lowered (``jax.stages.Lowered``: its
+        ``compile()``, ``as_text()``), e.g. to time its compilation."""
+        return self._jitted.lower(*self._arguments(carry, inputs))
+
     def __call__(self, carry: tuple, inputs: tuple):
         if self._jitted is not None:
             jax = jax_module()
             batch, steps = np.shape(inputs[0])[:2]
-            rows = bucket(batch, ROWS_BASE)
             try:
-                carry_out, outs = self._jitted(pad_to(tuple(carry), rows),
-                                               pad_to(tuple(inputs), rows, bucket(steps, 2, MIN_STEPS)),
-                                               np.int64(steps), np.int64(batch))
+                carry_out, outs = self._jitted(*self._arguments(carry, inputs))
             except jax.errors.JAXTypeError as exc:
                 log.info("%s does not trace under JAX (%s): it runs as numpy", self.name,
                          str(exc).splitlines()[0])

@@ -5,9 +5,10 @@ loop, :func:`loop_step` (:meth:`lftgym.systems.uas.closed_loop.ClosedLoop.step` 
 states: one code path for the physics), ``lambda(k) = F_s(k)^T lambda(k+1) + (+-1) E^T w(k)``,
 ``g(k) = F_d(k)^T lambda(k+1)``, two ways:
 
-- compiled (the default where JAX is available, :mod:`lftgym.backend`): the forward run is one
-  jitted ``lax.scan`` and each sample's vector-Jacobian product ``F^T lambda`` is taken by reverse
-  mode (``jax.vjp`` of the step, recomputed in a reversed ``lax.scan``: only the states are kept);
+- compiled (the default where JAX is available, :mod:`lftgym.backend`): the forward run is the
+  pair's own (the loops' compiled time loops, segment by segment, keeping each sample's loop
+  state) and each sample's vector-Jacobian product ``F^T lambda`` is taken by reverse mode
+  (``jax.vjp`` of the sample, recomputed from the kept state in a reversed compiled loop);
 - numpy (the reference): the Jacobians of each sample by complex step (exact to rounding: the EOM,
   aerodynamics, propulsion, wind rotation, controller and Dryden filters are complex-step safe,
   the actuators' saturations are ``np.clip``, whose complex form passes the imaginary part where

@@ -50,8 +50,9 @@ within 1 % of ``sigma^2`` at ``dt = 0.02``.
 Two backends, one model: steps 1-5 (:meth:`ClosedLoop.step`, with the divergence rule in
 :meth:`ClosedLoop.sample`) and the physics they call are written against the array namespace of
 their arguments (:mod:`lftgym.backend`), so :meth:`ClosedLoop.advance` runs them either as the
-batched numpy loop (the reference, complex-step safe) or compiled, as one jitted ``lax.scan``
-(the default where JAX is installed); ``tests/test_compiled.py`` holds the two to each other.
+batched numpy loop (the reference, complex-step safe) or compiled, as one jitted loop
+(:class:`~lftgym.backend.Scan`, the default where JAX is installed); ``tests/test_compiled.py``
+holds the two to each other.
 The reference histories, noise and disturbance scaling are computed in numpy on both paths.
 """
 
@@ -144,6 +145,15 @@ class Flight(Segment):
 
     time: np.ndarray
     final: LoopState
+
+
+def _arrays(tree) -> list[np.ndarray]:
+    """The numpy arrays in a tuple tree of arrays and dataclasses of arrays."""
+    if isinstance(tree, np.ndarray):
+        return [tree]
+    if isinstance(tree, tuple):
+        return [a for t in tree for a in _arrays(t)]
+    return [a for f in fields(tree) for a in _arrays(getattr(tree, f.name))]
 
 
 def _wrap_angle(angle):
@@ -252,6 +262,8 @@ class ClosedLoop:
         self._Wrot = jacobian(lambda w: wind_to_body(self.trim.x, w), np.zeros(3))
         act = self.actuators.linear(self.dt)
         self._Aa, self._Ba = act.A, act.B
+        #: one-row references of scenarios alike in every row (:meth:`_reference`)
+        self._alike_references: dict[tuple, tuple] = {}
         #: the time loop over :meth:`sample`: compiled where JAX is available and the models trace
         self._scan = Scan(self.sample, name="the UAS closed loop", compiled=compiled)
 
@@ -329,6 +341,41 @@ class ClosedLoop:
             return v
         return ref.control_point_values(v, np.arange(steps) * self.dt, steps * self.dt)
 
+    def _reference(self, reference: ref.ReferenceState, start: int, fpa, heading, batch: int, steps: int):
+        """The reference over a segment: ``(ReferenceState, ReferenceSegment, ref_bar, cos_h, sin_h)``
+        with ``ref_bar`` the reference relative to the moving trim.
+
+        A scenario alike in every row (scalar ``fpa`` and ``heading`` and one reference state,
+        e.g. the UAS pairs' straight-and-level flight) is computed for one row, kept (the pairs
+        repeat it every run) and shared by the rows as read-only views.
+        """
+        alike = np.ndim(fpa) == 0 and np.ndim(heading) == 0 and all(
+            np.all(a == a[:1]) for a in (reference.position, reference.fpa, reference.heading, reference.started))
+        if not alike:
+            fpa = self._segment_values(fpa, "fpa", batch, steps)
+            heading = self._segment_values(heading, "heading", batch, steps)
+            ref_state, ref_seg = ref.advance(self.trim, reference, fpa, heading, self.dt)
+            ref_bar = ref_seg.state - self.trim_state((start + np.arange(steps)) * self.dt)
+            return ref_state, ref_seg, ref_bar, np.cos(heading), np.sin(heading)
+        key = (float(as_finite_array(fpa, "fpa")), float(as_finite_array(heading, "heading")), int(start),
+               steps, *reference.position[0].tolist(), float(reference.fpa[0]), float(reference.heading[0]),
+               bool(reference.started[0]))
+        if key not in self._alike_references:
+            if len(self._alike_references) >= 256:
+                self._alike_references.clear()
+            one = ref.ReferenceState(*(np.array(a[:1]) for a in (reference.position, reference.fpa,
+                                                                  reference.heading, reference.started)))
+            parts = self._reference(one, start, np.full((1, steps), key[0]), np.full((1, steps), key[1]), 1, steps)
+            for a in _arrays(parts):
+                a.setflags(write=False)
+            self._alike_references[key] = parts
+        ref_state, ref_seg, ref_bar, cos_h, sin_h = self._alike_references[key]
+        rows = lambda a: np.broadcast_to(a, (batch,) + a.shape[1:])  # noqa: E731
+        return (ref.ReferenceState(*(np.repeat(a, batch, axis=0) for a in (ref_state.position, ref_state.fpa,
+                                                                          ref_state.heading, ref_state.started))),
+                ref.ReferenceSegment(*(rows(getattr(ref_seg, f.name)) for f in fields(ref.ReferenceSegment))),
+                rows(ref_bar), rows(cos_h), rows(sin_h))
+
     def step(self, x_bar, act, ctrl, eta, *, ref_bar, cos_h, sin_h, noise_path, wind, drive):
         """One sample of the loop for a batch (steps 1-5 of the module docstring; the body of
         :meth:`sample`; complex-step safe and backend-generic: numpy or JAX arrays).
@@ -386,8 +433,8 @@ class ClosedLoop:
         steps = int(steps)
         if steps < 1:
             raise ShapeError(f"steps must be at least 1, got {steps}")
-        fpa = self._segment_values(fpa, "fpa", batch, steps)
-        heading = self._segment_values(heading, "heading", batch, steps)
+        ref_state, ref_seg, ref_bar, cos_h, sin_h = self._reference(state.reference, state.step, fpa, heading,
+                                                                    batch, steps)
         wind = as_finite_array(steady_wind, "steady_wind")
         if wind.shape == (batch, 3):
             wind = np.repeat(wind[:, None], steps, axis=1)
@@ -401,13 +448,8 @@ class ClosedLoop:
         if noise.shape != (batch, steps, self.n_meas):
             raise ShapeError(f"sensor_noise must have shape ({batch}, {steps}, {self.n_meas}), "
                              f"got {noise.shape}")
-        physical_noise = noise * self.measurement_sigmas
-        ref_state, ref_seg = ref.advance(self.trim, state.reference, fpa, heading, self.dt)
-        cos_h, sin_h = np.cos(heading), np.sin(heading)
-        # Reference relative to the moving trim, and the noise in the controller's error frame.
-        times = (state.step + np.arange(steps)) * self.dt
-        ref_bar = ref_seg.state - self.trim_state(times)
-        noise_path = self._to_path_frame(physical_noise.copy(), cos_h, sin_h, wrap=False)
+        # The noise in the controller's error frame.
+        noise_path = self._to_path_frame(noise * self.measurement_sigmas, cos_h, sin_h, wrap=False)
         drive = turb @ self._Bw.T
 
         carry = (state.x_bar, state.actuators, state.controller, state.dryden, state.diverged)
@@ -427,8 +469,8 @@ class ClosedLoop:
         whose next state leaves :data:`DIVERGENCE_LIMITS` or whose ``u_bar`` is not finite is
         marked diverged and frozen from there on. Returns the next carry and the sample's
         ``(loop state [x_bar, actuators, controller, dryden], u_bar, tracking_error, actuators
-        applied, alive)``; backend-generic (the numpy
-        loop and the compiled ``lax.scan`` both run it: :mod:`lftgym.backend`).
+        applied, alive)``; backend-generic (the numpy loop and the compiled one both run it:
+        :mod:`lftgym.backend`).
         """
         x_bar, act, ctrl, eta, diverged = carry
         ref_bar, cos_h, sin_h, noise_path, wind, drive = inputs
