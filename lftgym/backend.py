@@ -7,8 +7,8 @@ code compiled. JAX runs in double precision (``jax_enable_x64``, set here before
 traced), so the two paths agree to rounding.
 
 :func:`jax_module` is the one gate to JAX: it imports it once and returns None where it is not
-installed (or ``LFTGYM_BACKEND=numpy`` asks for the reference path), saying so in one log line;
-the simulators then run as numpy.
+installed, saying so in one log line; :func:`use_compiled` says whether a simulator built now runs
+compiled (not where ``LFTGYM_BACKEND=numpy`` asks for the reference path); else it runs as numpy.
 """
 
 from __future__ import annotations
@@ -63,14 +63,11 @@ def _set_xla_flags() -> None:
 @functools.cache
 def jax_module() -> ModuleType | None:
     """The ``jax`` module with x64 enabled, XLA's CPU options set and the persistent compilation
-    cache set, or None (numpy only; logged once).
+    cache set, or None where JAX is not installed (logged once).
 
     The cache keeps compiled loops between processes (a UAS loop compiles in about a second, loads
     from the cache in a fraction of one).
     """
-    if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
-        log.info("%s=numpy: the simulators run as numpy (the compiled path is off)", BACKEND_VARIABLE)
-        return None
     try:
         import jax
     except ImportError as exc:
@@ -86,8 +83,25 @@ def jax_module() -> ModuleType | None:
 
 
 def compiled_available() -> bool:
-    """Whether the compiled (JAX) path can be used."""
+    """Whether the compiled (JAX) path can be used (JAX is installed)."""
     return jax_module() is not None
+
+
+def use_compiled(compiled: bool = True) -> bool:
+    """Whether a simulator built now with ``compiled`` runs compiled: JAX is installed and
+    ``LFTGYM_BACKEND=numpy`` does not ask for the reference path (read at each build; logged
+    once)."""
+    if not compiled:
+        return False
+    if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
+        _log_numpy_forced()
+        return False
+    return compiled_available()
+
+
+@functools.cache
+def _log_numpy_forced() -> None:
+    log.info("%s=numpy: the simulators run as numpy (the compiled path is off)", BACKEND_VARIABLE)
 
 
 def array_namespace(*arrays) -> ModuleType:
@@ -204,15 +218,15 @@ class Scan:
     name : str
         What ``f`` simulates, for the log line.
     compiled : bool
-        False: always the numpy loop.
+        False: always the numpy loop (so also where :func:`use_compiled` says no).
     reverse : bool
         Run from the last sample to the first (an adjoint's recursion).
     """
 
     def __init__(self, f, *, name: str, compiled: bool = True, reverse: bool = False) -> None:
         self.f, self.name, self.reverse = f, name, reverse
-        jax = jax_module() if compiled else None
-        self._jitted = None if jax is None else jax.jit(self._loop, compiler_options=COMPILER_OPTIONS)
+        self._jitted = (jax_module().jit(self._loop, compiler_options=COMPILER_OPTIONS)
+                        if use_compiled(compiled) else None)
 
     @property
     def compiled(self) -> bool:

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from lftgym.backend import traceable
+from lftgym.backend import traceable, use_compiled
 from lftgym.envs.pairs import ErrorPair, PairSegment, Scheduling, default_scheduling
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.polylpv import PolyLPV
@@ -74,7 +74,7 @@ def reference_loop(airspeed: float, dt: float, turbulence, compiled: bool = True
     every pair."""
     from lftgym.systems.uas.closed_loop import ClosedLoop
     try:
-        return _shared_loop(float(airspeed), float(dt), turbulence, bool(compiled))
+        return _shared_loop(float(airspeed), float(dt), turbulence, use_compiled(compiled))
     except TypeError:                       # an unhashable turbulence description: not shared
         return ClosedLoop(airspeed=airspeed, dt=dt, turbulence=turbulence, compiled=compiled)
 
