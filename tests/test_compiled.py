@@ -25,26 +25,34 @@ TOL = 1e-9
 STEPS = 60
 
 
+def _encoder(rng):
+    """A trim-exact tanh encoder of 3 scheduling parameters to m = 2 with a linear path (the CFNN's form)."""
+    from pipeline.cfnn.reduced import Encoder
+    W1 = np.zeros((3, 18))
+    W1[0, 0], W1[1, 6], W1[2, 7] = 1.0, 1.0, 1.0              # p, phi, theta
+    W1[:, 3:6] = 0.05 * rng.standard_normal((3, 3))
+    return Encoder(W1, [(rng.standard_normal((4, 3)), rng.standard_normal(4)),
+                        (rng.standard_normal((2, 4)), rng.standard_normal(2))],
+                   shift=np.zeros(3), scale=np.full(3, 0.2), nx=12, trim_exact=True,
+                   linear=0.3 * rng.standard_normal((2, 3)))
+
+
 def _lpv_models():
-    """A full LPV model in 3 scheduling parameters rho = W1 z_bar (the study's form, a plain
-    numpy map) and its CFNN reduction to m = 2 with a trim-exact tanh encoder (pipeline.cfnn)."""
-    from pipeline.cfnn.reduced import Encoder, expand_lpv
+    """A full LPV model in 3 scheduling parameters rho = W1 z_bar as a plain numpy map (the compiled
+    loop calls it on the host) and its CFNN reduction to m = 2, scheduled as the study does
+    (pipeline.study.study._scheduling of the encoder: traced into the compiled loop)."""
+    from pipeline.cfnn.reduced import expand_lpv
+    from pipeline.study.study import _scheduling
     rng = np.random.default_rng(3)
     Ad, Bd = discrete_eom(trim(25.0), 0.02)
     terms = {(0, 0, 0): np.hstack([Ad, Bd])}
     for exp in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (2, 0, 0), (1, 1, 0), (0, 1, 2)):
         terms[exp] = 1e-3 * rng.standard_normal((12, 18))
     full = PolyLPV(("rho1", "rho2", "rho3"), terms, 12, 6)
-    W1 = np.zeros((3, 18))
-    W1[0, 0], W1[1, 6], W1[2, 7] = 1.0, 1.0, 1.0              # p, phi, theta
-    W1[:, 3:6] = 0.05 * rng.standard_normal((3, 3))
-    encoder = Encoder(W1, [(rng.standard_normal((4, 3)), rng.standard_normal(4)),
-                           (rng.standard_normal((2, 4)), rng.standard_normal(2))],
-                      shift=np.zeros(3), scale=np.full(3, 0.2), nx=12, trim_exact=True)
+    encoder = _encoder(rng)
     reduced = expand_lpv(full, 0.1 * rng.standard_normal((3, 2)), np.zeros(3))
-    of_full = lambda x, u: np.concatenate([x, u], axis=-1) @ W1.T          # noqa: E731
-    of_reduced = lambda x, u: encoder(np.concatenate([x, u], axis=-1))     # noqa: E731
-    return {"full": (full, of_full), "reduced": (reduced, of_reduced)}
+    of_full = lambda x, u: np.concatenate([x, u], axis=-1) @ encoder.W1.T  # noqa: E731
+    return {"full": (full, of_full), "reduced": (reduced, _scheduling(encoder))}
 
 
 MODELS = ("linear", "reduced", "full")
@@ -72,11 +80,17 @@ def _rel(a, b):
 
 
 @pytest.mark.parametrize("kind,model", CASES)
-def test_compiled_pair_and_adjoint_agree_with_numpy(kind, model, lpv_models):
+def test_compiled_pair_and_adjoint_agree_with_numpy(kind, model, lpv_models, caplog):
+    """The full model's plain numpy scheduling map runs on the host (one log line), the reduced
+    model's encoder is traced into the compiled loop (no such line); both agree with numpy."""
+    import logging
     fast, slow = _pairs(kind, model, lpv_models)
     assert fast.reference._scan.compiled and not slow.reference._scan.compiled
     d = _disturbance(fast)
-    segs = [p.advance(p.initial(d.shape[0]), d, 0, None)[1] for p in (fast, slow)]
+    with caplog.at_level(logging.INFO, logger="lftgym.backend"):
+        segs = [p.advance(p.initial(d.shape[0]), d, 0, None)[1] for p in (fast, slow)]
+    on_host = sum("is plain numpy" in r.message for r in caplog.records)
+    assert on_host == (model == "full")
     assert np.array_equal(segs[0].valid, segs[1].valid) and segs[1].valid.all()
     assert _rel(segs[0].dy, segs[1].dy) <= TOL
     adjoints = [UASAdjoint(p) for p in (fast, slow)]
@@ -86,6 +100,27 @@ def test_compiled_pair_and_adjoint_agree_with_numpy(kind, model, lpv_models):
     w = np.random.default_rng(2).standard_normal(runs[1].dy.shape)
     g = [a.adjoint(r, w) for a, r in zip(adjoints, runs)]
     assert np.any(g[1] != 0.0) and _rel(g[0], g[1]) <= TOL
+
+
+def test_encoder_and_study_scheduling_trace_under_jax():
+    """The CFNN encoder and the study's scheduling map, jitted, against their numpy values (1e-12
+    relative: the same products and tanh, XLA's within a few ulp of libm's); on numpy arrays the
+    encoder still returns numpy (the reference path is unchanged)."""
+    from lftgym.backend import jax_module
+    from pipeline.study.study import _scheduling
+    jax = jax_module()
+    rng = np.random.default_rng(7)
+    encoder = _encoder(rng)
+    x, u = 0.3 * rng.standard_normal((5, 12)), 0.3 * rng.standard_normal((5, 6))
+    rho = _scheduling(encoder)
+    reference = rho(x, u)
+    assert type(reference) is np.ndarray and reference.shape == (5, 2)
+    assert np.array_equal(encoder(np.zeros((1, 18))), np.zeros((1, 2)))        # trim-exact
+    traced = np.asarray(jax.jit(rho)(x, u))
+    assert _rel(traced, reference) <= 1e-12
+    z = np.concatenate([x, u], axis=-1)
+    assert _rel(np.asarray(jax.jit(encoder)(z)), encoder(z)) <= 1e-12
+    assert _rel(np.asarray(jax.jit(encoder.from_state)(x)), encoder.from_state(x)) <= 1e-12
 
 
 def test_compiled_loop_agrees_through_saturation_and_divergence():

@@ -9,6 +9,7 @@ from math import comb
 import numpy as np
 
 from lftgym._checks import as_finite_array
+from lftgym.backend import array_namespace
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.lft import LFT
 from lftgym.polylpv import PolyLPV
@@ -19,7 +20,8 @@ Poly = dict[tuple[int, ...], float]
 
 
 class Encoder:
-    """``mu = eta(W1 z_bar)`` in numpy over any leading batch shape (for quasi-LPV simulation).
+    """``mu = eta(W1 z_bar)`` over any leading batch shape (for quasi-LPV simulation), on numpy or
+    JAX arrays (:func:`~lftgym.backend.array_namespace`: the compiled loops trace it).
 
     ``c = (W1 z - shift) / scale``, then ``c = g(W_k c + b_k)`` for each layer, with ``g`` tanh
     (the CFNN, eq. (11)) or the identity (the linear PCA encoder), plus ``linear @ c1`` (the
@@ -79,14 +81,15 @@ class Encoder:
     def from_rho(self, rho) -> np.ndarray:
         """``mu = eta(rho)``, eq. (11) (``eta(rho) - eta(0)`` with ``trim_exact``)."""
         rho = _numeric(rho)
+        xp = array_namespace(rho)
         c = (rho.reshape(-1, rho.shape[-1]) - self.shift) / self.scale
         if self.trim_exact:                  # the value at trim, in the same products as the samples
-            c = np.concatenate([c, (np.zeros((1, rho.shape[-1])) - self.shift) / self.scale])
+            c = xp.concatenate([c, (np.zeros((1, rho.shape[-1])) - self.shift) / self.scale])
         h = c
         for weight, bias in self.layers:
             h = h @ weight.T + bias
             if self.activation == "tanh":
-                h = np.tanh(h)
+                h = xp.tanh(h)
         if self.linear is not None:
             h = h + c @ self.linear.T
         if self.trim_exact:
@@ -108,11 +111,13 @@ class Encoder:
         return self.from_rho(x_bar @ self.W1[:, :self.nx].T)
 
 
-def _numeric(values) -> np.ndarray:
-    """``values`` as a float array, or complex where it is complex (the encoder is complex-step
-    safe: the adjoints of the falsification envs differentiate through it, :mod:`lftgym.envs.uas_gradients`)."""
-    values = np.asarray(values)
-    return values.astype(np.result_type(values.dtype, float), copy=False)
+def _numeric(values):
+    """``values`` as a float array of its own namespace (numpy or JAX), or complex where it is
+    complex (the encoder is complex-step safe: the numpy adjoints of the falsification envs
+    differentiate through it, :mod:`lftgym.envs.uas_gradients`)."""
+    xp = array_namespace(values)
+    values = xp.asarray(values)
+    return xp.asarray(values, dtype=xp.result_type(values.dtype, float))
 
 
 def _poly_mul(a: Poly, b: Poly) -> Poly:

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from lftgym.backend import array_namespace
 from lftgym.errors import ConfigError
 from lftgym.linearize import linearize
 from lftgym.systems.small import SmallSystem
@@ -371,5 +372,7 @@ def _box_tag(scale: float) -> str:
 
 
 def _scheduling(of_z: Callable[[np.ndarray], np.ndarray]):
-    """A scheduling map ``(x_bar, u_bar) -> parameters`` from a map of ``z_bar = [x_bar; u_bar]``."""
-    return lambda x, u: of_z(np.concatenate([x, u], axis=-1))
+    """A scheduling map ``(x_bar, u_bar) -> parameters`` from a map of ``z_bar = [x_bar; u_bar]``,
+    backend-generic (:func:`~lftgym.backend.array_namespace`) where ``of_z`` is, so the compiled
+    error loops trace it instead of calling it on the host."""
+    return lambda x, u: of_z(array_namespace(x, u).concatenate([x, u], axis=-1))
