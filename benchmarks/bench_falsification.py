@@ -25,7 +25,9 @@ compiled (JAX) path, and prints, in one run:
    that compiles the shapes).
 
 Usage: ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_falsification.py [--batch 64] [--repeats 5]``
-(``--kinds gain`` for one pair; the numpy gradients take up to a minute each).
+(``--kinds gain`` for one pair; the numpy gradients take up to a minute each). The first calls
+compile against a fresh persistent cache; with ``LFTGYM_JAX_CACHE=DIR`` they use ``DIR``, so a
+second run with the same ``DIR`` prints the first calls on a warm cache.
 """
 
 from __future__ import annotations
@@ -37,7 +39,9 @@ import time
 
 from lftgym.backend import CACHE_VARIABLE
 
-os.environ[CACHE_VARIABLE] = tempfile.mkdtemp(prefix="bench-jax-cache-")   # first calls compile cold
+# first calls compile cold: against a fresh persistent cache unless LFTGYM_JAX_CACHE names one
+os.environ.setdefault(CACHE_VARIABLE, tempfile.mkdtemp(prefix="bench-jax-cache-"))
+CACHE_ENTRIES = len(os.listdir(os.environ[CACHE_VARIABLE])) if os.path.isdir(os.environ[CACHE_VARIABLE]) else 0
 
 import numpy as np  # noqa: E402
 
@@ -76,8 +80,9 @@ def costs(env: ErrorGain, batch: int, grad_batch: int, repeats: int, compiled: b
 
 def part_costs(args) -> None:
     gb = args.grad_batch
-    print(f"1. seconds per simulation and per gradient, numpy against compiled (first calls: compile, "
-          f"cold cache)\n{'pair':5s} {'path':9s} {'s/sim b=1':>10s} {f's/sim b={args.batch}':>11s} "
+    warmth = "cold" if CACHE_ENTRIES == 0 else f"warm, {CACHE_ENTRIES} entries"
+    print(f"1. seconds per simulation and per gradient, numpy against compiled (first calls: trace and "
+          f"compile, persistent cache {warmth})\n{'pair':5s} {'path':9s} {'s/sim b=1':>10s} {f's/sim b={args.batch}':>11s} "
           f"{'s/grad b=1':>11s} {'grad/sim b=1':>13s} {'adj/sim b=1':>12s} {f'grad/sim b={gb}':>13s} "
           f"{f'adj/sim b={gb}':>12s} {'charged':>8s}  first calls s")
     for kind in args.kinds:
@@ -113,9 +118,11 @@ def reverse_arguments(loop, batch: int):
 
 
 def part_compile(args) -> None:
+    from jax._src import compilation_cache           # is_cache_used() is memoised: reset it
     jax = jax_module()
     jax.clear_caches()
     jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
     print(f"\n2. compiled functions, compiled cold ({STEPS} samples, rows bucket = the batch's)\n"
           f"{'function':34s} {'rows':>5s} {'lower s':>8s} {'compile s':>10s} {'HLO lines':>10s} {'us/row/sample':>14s}")
     loops = {"nonlinear loop": make_env("gain", True).pair.reference,
@@ -138,6 +145,7 @@ def part_compile(args) -> None:
                 print(f"{name + ' ' + what:34s} {batch:5d} {lower:8.2f} {compile_s:10.2f} "
                       f"{len(lowered.as_text().splitlines()):10d} {1e6 * best / (batch * STEPS):14.3f}", flush=True)
     jax.config.update("jax_enable_compilation_cache", True)
+    compilation_cache.reset_cache()
 
 
 def part_power(budget: int, starts: int) -> None:
