@@ -26,7 +26,9 @@ INVALID_REASONS = ("left_envelope", "scheduling", "diverged")
 
 
 def falsify(env: ErrorGain, name: str, budget: int, seed: int, model=None) -> dict:
-    """One falsification run: best (over valid prefixes), curve, and the runs cut short by reason.
+    """One falsification run: best (over valid prefixes), curve, the runs cut short by reason, and
+    how it stopped (``converged``: the agent's stopping rule held, False: it stopped on its budget,
+    None: an agent without a rule, e.g. Monte Carlo; ``stop``: "converged" or "budget").
 
     With a linear ``model`` of the env's map, the agent starts from the model's worst case
     (``agents.make("seeded", agent=name, model=model)``)."""
@@ -37,7 +39,16 @@ def falsify(env: ErrorGain, name: str, budget: int, seed: int, model=None) -> di
     invalid = {r: sum(x == r for x in reasons) for r in INVALID_REASONS}
     return {"best": result.best_objective, "curve": result.curve.tolist(), "n_simulations": result.n_simulations,
             "seconds": time.perf_counter() - start, "best_params": result.best_params.tolist(),
-            "invalid": {"total": sum(invalid.values()), **invalid}}
+            "invalid": {"total": sum(invalid.values()), **invalid},
+            "converged": result.extras.get("converged"), "stop": result.extras.get("stop", "budget")}
+
+
+def stop_text(converged: bool | None) -> str:
+    """How a search ended, in words: "converged", "stopped on its budget" (its rule did not hold),
+    or "its budget" for an agent without a stopping rule (Monte Carlo)."""
+    if converged is None:
+        return "its budget (no stopping rule)"
+    return "converged" if converged else "stopped on its budget"
 
 
 def scheduling_limits(bounds: dict) -> tuple[np.ndarray, np.ndarray] | None:
@@ -84,9 +95,11 @@ def error_bounds(make_env: Callable[[str], ErrorGain], *, pairs: Sequence[str], 
             run = falsify(env, name, budget, seed, seed_model if prefix == "agent" else None)
             entry.update({f"{prefix}_bound": run["best"], f"{prefix}_curve": run["curve"],
                           f"{prefix}_seconds": run["seconds"], f"{prefix}_simulations": run["n_simulations"],
-                          f"{prefix}_invalid": run["invalid"]})
-            log.info("error pair %s, %s: bound %.4g (%d of %d runs cut short at the edge of H or of the "
-                     "scheduling bounds)", kind, name, run["best"], run["invalid"]["total"], run["n_simulations"])
+                          f"{prefix}_invalid": run["invalid"], f"{prefix}_converged": run["converged"],
+                          f"{prefix}_stop": run["stop"]})
+            log.info("error pair %s, %s: bound %.4g in %d simulations, %s (%d runs cut short at the edge of H "
+                     "or of the scheduling bounds)", kind, name, run["best"], run["n_simulations"],
+                     stop_text(run["converged"]), run["invalid"]["total"])
         out[kind] = entry
     return out
 
@@ -98,4 +111,5 @@ def sandwich_gain(env: ErrorGain, *, agent: str, budget: int, seed: int, seed_mo
     return {"gain": res["best"], "curve": res["curve"], "seconds": res["seconds"], "agent": agent,
             "model_seed": seed_model is not None,
             "n_simulations": res["n_simulations"], "invalid": res["invalid"],
+            "converged": res["converged"], "stop": res["stop"],
             "horizon_s": env.horizon * dt}

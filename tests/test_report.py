@@ -30,7 +30,8 @@ NO_INVALID = {"total": 0, "left_envelope": 0, "scheduling": 0, "diverged": 0}
 def _pair(bound: float, mc: float, invalid: dict | None = None) -> dict:
     curve = list(np.linspace(0.5, 1.0, 8) * bound)
     return {"agent": "cmaes", "budget": 8, "agent_bound": bound, "agent_curve": curve, "agent_seconds": 1.25,
-            "agent_simulations": 8, "agent_invalid": invalid or dict(NO_INVALID), "mc_bound": mc,
+            "agent_simulations": 8, "agent_invalid": invalid or dict(NO_INVALID), "agent_converged": True,
+            "agent_stop": "converged", "mc_bound": mc,
             "mc_curve": list(np.linspace(0.4, 1.0, 8) * mc), "mc_seconds": 0.5, "mc_simulations": 8,
             "mc_invalid": dict(NO_INVALID)}
 
@@ -112,6 +113,19 @@ def test_findings_judge_ii_on_the_eom_pair_and_state_the_sandwich():
     assert "at m = 1 it is 0.275, above 0.22 at m = 0" in ii["text"] and "simulations" in ii["reason"]
 
 
+def test_finding_ii_and_table_ii_name_the_searches_that_stopped_on_their_budget(tmp_path):
+    res = results()
+    for m in (1, 6):
+        res["error_gain"][m]["eom"].update(agent_converged=False, agent_stop="budget")
+    ii = findings(res)["ii_error_bound_shrinks_as_m_grows"]
+    assert ii["holds"] is True and ii["budget_limited"] == [1, 6]
+    assert "budget-limited: the searches at m = 1, 6 stopped on their budget" in ii["text"]
+    del res["error_gain"][2]["eom"]["agent_converged"]           # a result stored before searches recorded it
+    text = write_report(res, load_config(quick=True), tmp_path, quick=True)["md"].read_text()
+    assert "| 1 | 16 | eom | 0.0601 |" in text and "| 8 | budget, 8 |" in text and "| 8 | - |" in text
+    assert findings(results())["ii_error_bound_shrinks_as_m_grows"]["budget_limited"] == []
+
+
 def test_finding_i_names_the_trainings_cut_by_their_limit():
     res = results()
     res["cfnn"][0]["train_loss"] = 1e-2                       # m = 2 above m = 1
@@ -145,8 +159,9 @@ def test_report_md_is_for_a_reader(tmp_path):
     assert "0.1235" in text and "0.123456" not in text            # four significant digits
     # Table II: both pairs with the invalid runs; Table III: each gamma beside its lower bound, a dash and the
     # status where there is none, never None
-    assert "| 0 | 0 | eom | 0.1235 | 0.1111 | 8 | 3 (2 left H, 1 rho/mu out of the IQC bounds) / 0 |" in text
-    assert "| 0 | 0 | iqc | 0.2 | 0.22 | 8 | 0 / 0 |" in text
+    assert ("| 0 | 0 | eom | 0.1235 | 0.1111 | 8 | converged, 8 | 3 (2 left H, 1 rho/mu out of the IQC bounds) / 0 |"
+            in text)
+    assert "| 0 | 0 | iqc | 0.2 | 0.22 | 8 | converged, 8 | 0 / 0 |" in text
     assert "| 0 | 0 | none | - | 89 <= 89.41 | 1.005 | verified | 18 | 0.7 |" in text
     assert "| 0 | 0 | iqc pair's (the whole nonlinear loop) | 0.22 | 89 <= 89.49 | 1.006 | verified |" in text
     assert "| 6 | 35 | eom pair's (EOM only, the paper's) | 0.0101 | 80 <= (timeout) | - | timeout |" in text

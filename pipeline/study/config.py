@@ -162,9 +162,10 @@ class ErrorGainConfig:
     model_seed: bool = True
     """Start the agent from the worst case of the linear loop at trim (the LFT's nominal part;
     :mod:`agents.seeding`), computed on that model and charged one simulation."""
-    budget: int = 128
-    """Simulations per search (a forward run of the UAS loops with its adjoint is charged 10), the
-    same for Monte Carlo."""
+    budget: int = 1024
+    """Simulations per search (a forward run of the UAS loops with its adjoint is charged 5 on the
+    compiled path, 10 on numpy), the same for Monte Carlo. A search ends earlier when its stopping
+    rule holds; Table II says which did."""
     monte_carlo: bool = True
     horizon_s: float | None = None
     """Horizon of one run (s); None: 60 s for the UAS (more than five times the linear loop's
@@ -180,7 +181,7 @@ class ErrorGainConfig:
     """UAS error pairs: "iqc" (the model loop the IQC analysis sees; its bound is the IQC's
     Delta_E) and "eom" (only the EOM differs; finding (ii) is judged on it). Both by default."""
     seed: int = 0
-    sandwich_budget: int = 128
+    sandwich_budget: int = 1024
     """Budget of the falsification of the nonlinear closed loop's gain ||x_bar|| / ||d||."""
     workers: int = 2
     """Searches (one per m, and the sandwich) run at once in child processes; not part of the

@@ -58,20 +58,27 @@ def _finding_ii(res: dict) -> dict:
     if len(ms) < 2:
         return {"holds": None, "bound": bounds, "reason": "fewer than two m", "text": "not checked: fewer than two m"}
     bad = [(a, b) for a, b in zip(ms, ms[1:]) if bounds[a] < bounds[b] * (1 - RTOL)]
+    limited = [m for m in ms if errors[m][pair].get("agent_converged") is False]
+    limited_text = (f"budget-limited: the searches at {ms_text(limited)} stopped on their budget before their "
+                    "stopping rule held" if limited else "")
     if not bad:
-        return {"holds": True, "bound": bounds, "pair": pair,
-                "text": f"holds ({pair} pair; the larger of the two searches' bounds): {listing}"}
+        return {"holds": True, "bound": bounds, "pair": pair, "budget_limited": limited,
+                "text": f"holds ({pair} pair; the larger of the two searches' bounds): {listing}"
+                        + (f"; {limited_text}" if limited else "")}
     budget = errors[ms[0]][pair]["budget"]
     why = "; ".join(f"at m = {b} it is {sig4(bounds[b])}, above {sig4(bounds[a])} at m = {a}" for a, b in bad)
     invalid = {m: errors[m][pair].get("agent_invalid", {}).get("total", 0) for m in ms}
     reason = (f"each bound is the largest ratio found in {budget} simulations per search (a lower bound of "
               "the true gain of Delta_E), so a search that falls short at the smaller m, or a true gain that "
               "does not fall with m, gives this order")
+    if limited:
+        reason += f"; {limited_text}"
     if any(invalid.values()):
         reason += f"; of the {budget} runs of {errors[ms[0]][pair]['agent']}, these were cut short at the edge of H " \
                   "or of the scheduling bounds (counted only up to there): " + ", ".join(
                       f"{invalid[m]} at m = {m}" for m in ms if invalid[m])
-    return {"holds": False, "bound": bounds, "pair": pair, "violations": [[a, b] for a, b in bad], "reason": reason,
+    return {"holds": False, "bound": bounds, "pair": pair, "budget_limited": limited,
+            "violations": [[a, b] for a, b in bad], "reason": reason,
             "text": f"does not hold ({pair} pair; the larger of the two searches' bounds): {listing}; {why}; "
                     f"{reason}"}
 

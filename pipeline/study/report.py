@@ -211,9 +211,9 @@ def _table_ii(res: dict) -> list[str]:
          "sees (with its bound the nonlinear loop lies inside the LFT). Table III is analysed with each. Bounds are over valid runs and prefixes only: a run "
          "that left H, whose parameters left the IQC's bounds, or that diverged is cut short there and "
          "counts only up to its last valid sample.", "",
-         "| m | Delta size | pair | falsification | Monte Carlo | budget | runs cut short (falsification / MC) "
-         "| time s (falsification / MC) |",
-         "|---|---|---|---|---|---|---|---|"]
+         "| m | Delta size | pair | falsification | Monte Carlo | budget | falsification ended | runs cut short "
+         "(falsification / MC) | time s (falsification / MC) |",
+         "|---|---|---|---|---|---|---|---|---|"]
     agent = None
     for m in sorted(errors):
         for pair in pairs_of(errors):
@@ -222,7 +222,8 @@ def _table_ii(res: dict) -> list[str]:
                                   if e.get("model_seed") else "")
             same = f" (= {e['same_as']})" if e.get("same_as") else ""
             L.append(f"| {m} | {res['models'][m]['delta_size']} | {pair}{same} | {sig4(e['agent_bound'])} "
-                     f"| {sig4(e.get('mc_bound'))} | {e['budget']} | {_invalid_text(e.get('agent_invalid'))} / "
+                     f"| {sig4(e.get('mc_bound'))} | {e['budget']} | {_ended(e)} "
+                     f"| {_invalid_text(e.get('agent_invalid'))} / "
                      f"{_invalid_text(e.get('mc_invalid'))} | {_s(e.get('agent_seconds'))} / "
                      f"{_s(e.get('mc_seconds'))} |")
     L += ["", f"Falsifier: {agent or '-'}; the IQC analyses use the larger of the two bounds of each pair."
@@ -230,6 +231,17 @@ def _table_ii(res: dict) -> list[str]:
              "the two pairs are one."
              if any(e.get("same_as") for entry in errors.values() for e in entry.values()) else ""), ""]
     return L
+
+
+def _ended(entry: dict) -> str:
+    """How a Table II falsification ended, with the simulations it used: "converged, 87",
+    "budget, 128" (its stopping rule did not hold), "no rule, 128" (an agent without one), "-"
+    for a result stored before searches recorded it."""
+    if "agent_converged" not in entry:
+        return "-"
+    converged = entry["agent_converged"]
+    word = "no rule" if converged is None else "converged" if converged else "budget"
+    return f"{word}, {entry['agent_simulations']}"
 
 
 def _sandwich(res: dict, found: dict) -> list[str]:
@@ -241,7 +253,8 @@ def _sandwich(res: dict, found: dict) -> list[str]:
                 f" ({_invalid_text(invalid)} of them cut short, counted up to their last valid sample)")
     z = _output(res)
     L = [f"## Sandwich: the nonlinear loop's gain from d to {z}", "",
-         f"{s['agent']}{' (model-seeded)' if s.get('model_seed') else ''} searched d{horizon} in {s['n_simulations']} simulations{excluded} and found the "
+         f"{s['agent']}{' (model-seeded)' if s.get('model_seed') else ''} searched d{horizon} in {s['n_simulations']} simulations{excluded}"
+         f"{_sandwich_stop(s)} and found the "
          f"ratio ||{z}|| / ||d|| = {sig4(s['gain'])}: a lower bound of the nonlinear loop's gain. The IQC gamma "
          "with the iqc pair's Delta_E is an upper bound, so the true gain lies between the two.", ""]
     if item["ratio"]:
@@ -255,6 +268,13 @@ def _sandwich(res: dict, found: dict) -> list[str]:
     else:
         L += ["No gamma with the iqc pair's Delta_E was verified, so the gain has no upper bound in this run.", ""]
     return L
+
+
+def _sandwich_stop(s: dict) -> str:
+    """", converged" / ", stopped on its budget (not converged)" for the sandwich's search."""
+    if s.get("converged") is None:
+        return ""
+    return ", converged," if s["converged"] else ", stopped on its budget (not converged),"
 
 
 def _disturbance(res: dict) -> list[str]:
