@@ -19,12 +19,14 @@ grid problem with Delta_E, and as many as before on three others.
 
 Rate-bounded SLTV (discrete swapping lemma, derivation)
 -------------------------------------------------------
-Let ``xi^v`` be the state of the chain ``psi = col(1, 1/(z-p), ..., 1/(z-p)^(L-1))`` driven by
-``v`` (``xi_1(k+1) = p xi_1 + v``, ``xi_i(k+1) = p xi_i + xi_{i-1}``) and ``xi^w`` the same chain
-driven by ``w = rho v``. With ``delta(k) = rho(k+1) - rho(k)`` the swapping error
-``e = xi^w - rho xi^v`` obeys, stage by stage (``e_0 = 0``),
-``e_i(k+1) = p e_i(k) + e_{i-1}(k) - delta(k) xi^v_i(k+1)``,
-i.e. ``e(k+1) = A_psi e(k) - q(k)`` with ``q = delta eta`` and ``eta(k) = xi^v(k+1)``.
+Let ``xi^v`` be the state of the basis filter ``xi(k+1) = A_psi xi + B_psi v`` of
+``psi = col(1, 1/(z-p), ..., 1/(z-p)^(L-1))`` (a chain of lags: ``xi_1(k+1) = p xi_1 + v``,
+``xi_i(k+1) = p xi_i + xi_{i-1}``) or of ``col(1, 1/(z-p_1), ..., 1/(z-p_n))`` (parallel lags,
+``SLTV.poles``), driven by ``v``, and ``xi^w`` the same filter driven by ``w = rho v``. With
+``delta(k) = rho(k+1) - rho(k)`` the swapping error ``e = xi^w - rho xi^v`` obeys (rho is a
+scalar, so it commutes with ``A_psi`` and ``B_psi``)
+``e(k+1) = A_psi (e + rho xi^v) + B_psi rho v - rho(k+1) (A_psi xi^v + B_psi v) = A_psi e - q(k)``
+with ``q = delta eta`` and ``eta(k) = xi^v(k+1)``.
 So ``s = xi^w - e`` is a filter state, ``s(k+1) = A_psi s + B_psi w + q``, and exactly
 ``rho(k) [v; xi^v(k)] = [w; s(k)]`` for zero initial states. The block is therefore replaced by
 the extended block ``(v, eta) -> (w, q) = (rho v, delta eta)`` with two pointwise constraints:
@@ -75,6 +77,11 @@ def pole_basis(poles) -> Filter:
     n = len(poles)
     return Filter(np.diag(np.asarray(poles, float)), np.ones((n, 1)),
                   np.vstack([np.zeros((1, n)), np.eye(n)]), np.eye(n + 1, 1))
+
+
+def sltv_basis(desc: SLTV) -> Filter:
+    """The basis filter of a rate-bounded SLTV description: the chain, or parallel lags at ``desc.poles``."""
+    return chain_basis(desc.basis_length, desc.pole) if desc.poles is None else pole_basis(desc.poles)
 
 
 def band_weights(omega: float, poles) -> np.ndarray:
@@ -145,7 +152,7 @@ class SLTVMultiplier(Multiplier):
         super().__init__(name)
         self.desc, self.phi_rows, self.theta_cols = desc, phi_rows, theta_cols
         self.r = len(phi_rows)
-        self.L = 1 if desc.rate is None else desc.basis_length
+        self.L = 1 if desc.rate is None else desc.length
         self.n_q = self.r * (self.L - 1) if (desc.rate is not None and desc.rate > 0) else 0
         n = self.r * self.L
         self.D = cp.Variable((n, n), symmetric=True, name=f"D_{name}")
@@ -161,7 +168,7 @@ class SLTVMultiplier(Multiplier):
         v, w = sig.phi(self.phi_rows), sig.theta(self.theta_cols)
         if self.L == 1:
             return
-        basis = chain_basis(self.L, self.desc.pole).kron(self.r)
+        basis = sltv_basis(self.desc).kron(self.r)
         self.f_v = aug.add_filter(basis, v)
         nq = basis.A.shape[0]
         drive = np.vstack([w, sig.q(self.q_slice)]) if self.n_q else w

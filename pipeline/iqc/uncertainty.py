@@ -62,12 +62,17 @@ class SLTV:
         multiplier (ignored when ``rate`` is None; L = 1 gives the D-G scaling again).
     pole : float
         The basis pole p, ``|p| < 1``.
+    poles : sequence of float, optional
+        Distinct real poles ``p_1..p_n`` inside the unit circle: the basis
+        ``psi = col(1, 1/(z-p_1), ..., 1/(z-p_n))`` instead of the chain (``basis_length`` and
+        ``pole`` are then ignored; the length is ``n + 1``).
     """
 
     bounds: tuple[float, float]
     rate: float | None = None
     basis_length: int = 2
     pole: float = -0.5
+    poles: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if len(tuple(self.bounds)) != 2:
@@ -83,6 +88,16 @@ class SLTV:
             object.__setattr__(self, "rate", nu)
         object.__setattr__(self, "basis_length", _length(self.basis_length, "SLTV basis_length"))
         object.__setattr__(self, "pole", _pole(self.pole, "SLTV pole"))
+        if self.poles is not None:
+            poles = tuple(_pole(q, "SLTV pole") for q in self.poles)
+            if not poles or len(set(poles)) != len(poles):
+                raise ConfigError(f"SLTV poles must be distinct and at least one, got {self.poles!r}")
+            object.__setattr__(self, "poles", poles)
+
+    @property
+    def length(self) -> int:
+        """Length of the multiplier's basis: ``len(poles) + 1``, else ``basis_length``."""
+        return self.basis_length if self.poles is None else len(self.poles) + 1
 
     @property
     def center(self) -> float:
