@@ -126,3 +126,12 @@ def test_poles_are_checked():
     with pytest.raises(ConfigError, match="inside the unit circle"):
         SLTV((0.0, 1.0), rate=0.1, poles=(1.5,))
     assert SLTV((0.0, 1.0), rate=0.1, poles=(0.1, 0.2)).length == 3
+
+
+def test_interior_point_method_on_the_stacked_vertex_lmis_matches_clarabel(lft):
+    # the IPM imposes the 8 vertex LMIs as one block (ipm.STACKED); Clarabel sees them one by one
+    with _coupled():
+        kyp = analyze(lft, _descriptions(0.2))
+        freq = analyze(lft, _descriptions(0.2), method="frequency", solver="IPM")
+    assert kyp.verified and freq.verified
+    assert freq.gamma == pytest.approx(kyp.gamma, rel=2e-3)     # grid refinement and back-off

@@ -30,6 +30,7 @@ import cvxpy as cp
 import numpy as np
 
 from lftgym.errors import ConfigError
+from pipeline.iqc.ipm import STACKED
 from pipeline.iqc.multipliers import Multiplier, SLTVMultiplier
 
 MAX_BLOCKS = 8
@@ -88,10 +89,17 @@ class CoupledSLTVMultiplier(Multiplier):
         return Q + S @ E + E @ S.T + E @ R @ E
 
     def constraints(self):
+        """The vertex LMIs (tagged for :mod:`pipeline.iqc.ipm` as one family, ``[I; Sigma]' Pi [I; Sigma] >= 0``)
+        and ``R_ii <= 0``."""
+        n = len(self.phi_rows)
+        Y = np.stack([np.vstack([np.eye(n), np.diag(s)]) for s in self._vertices])
+        family = (id(self), Y, self._Pi(self.Q, self.S, self.R))
         out = []
         for s in self._vertices:
             V = self._vertex(self.Q, self.S, self.R, s)
-            out.append(0.5 * (V + V.T) >> 0)
+            con = 0.5 * (V + V.T) >> 0
+            setattr(con, STACKED, family)
+            out.append(con)
         out += [-self.R[sl, sl] >> 0 for sl in self._diag]
         return out
 

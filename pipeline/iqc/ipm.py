@@ -366,6 +366,14 @@ class Iterate:
                        [np.concatenate([self.Z[0], _herm(Z_new)]), *self.Z[1:]], self.s, self.z)
 
 
+STACKED = "ipm_stack"
+"""Attribute of a cvxpy PSD constraint ``Y_k' M Y_k >= 0`` that is one of a family sharing ``M``:
+``(key, Y, M)`` with ``Y`` of shape ``(K, m, n)`` holding every member's ``Y_k``. The IPM imposes
+the family as one block of K LMIs (its Schur complement then costs one product per pair of
+classes, as a frequency grid does, instead of one dense update per LMI); the cvxpy routes see the
+constraints themselves. :mod:`pipeline.iqc.coupled` tags its vertex LMIs so."""
+
+
 class GridTemplate:
     """The frequency-free part of the gridded IQC SDP, built once for every grid of a refinement.
 
@@ -390,8 +398,12 @@ class GridTemplate:
                            shape=(nd * nd, n))
         self.terms.append((Fd, None, _term(np.zeros((0, nd, 0)), Jg.tocsr())))
         self.fixed: list[_Block] = []                        # the multipliers' LMIs
-        a0, G = [], []
+        a0, G, stacks = [], [], {}
         for con in constraints:
+            stack = getattr(con, STACKED, None)
+            if stack is not None:
+                stacks.setdefault(stack[0], stack[1:])
+                continue
             if isinstance(con, cp.constraints.PSD):
                 m = con.args[0].shape[0]
                 J, off = _symmetrised(*par.affine(con.args[0], n), m)
@@ -403,6 +415,11 @@ class GridTemplate:
                 G.append(-J)
             else:
                 raise TypeError(f"the IPM solver does not handle {type(con).__name__} constraints")
+        for Y, M in stacks.values():                          # Y_k' M Y_k >= 0, one block for every k
+            m = M.shape[0]
+            J, off = _symmetrised(*par.affine(M, n), m)
+            Yc = np.asarray(Y, dtype=complex)
+            self.fixed.append(_Block(_sandwich(Yc, off.reshape(m, m)), 1.0, [_term(Yc, J)]))
         self.a0 = np.concatenate(a0) if a0 else np.zeros(0)
         self.G = sp.vstack(G, format="csr") if G else sp.csr_matrix((0, n))
         self.c = np.zeros(n)
