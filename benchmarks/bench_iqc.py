@@ -17,6 +17,8 @@ Usage::
     python benchmarks/bench_iqc.py --methods kyp frequency --solvers CLARABEL SCS
     python benchmarks/bench_iqc.py --sizes --cases tiny small medium large case
     python benchmarks/bench_iqc.py --floor --cases large case   # the IPM's arithmetic floor
+    python benchmarks/bench_iqc.py --solvers IPM --methods frequency --cases small medium \
+        --coupled --unstacked --frozen     # coupled blocks; vertex LMIs stacked or not; lower bound
     git worktree add /tmp/old_tree <commit>             # then, old and new in the same sitting:
     python benchmarks/bench_iqc.py --solvers IPM --methods frequency --cases case --old /tmp/old_tree
 
@@ -28,6 +30,12 @@ round) and the solve's seconds per iteration. ``--floor`` prints, per case, the 
 IPM iteration on the initial grid (:func:`iteration_flops`) and the seconds they
 take at least at this machine's peak rate (a large ``dgemm``, one thread): the floor that no
 tuning of the iteration's code can pass.
+
+``--coupled`` adds the full-block multiplier of :mod:`pipeline.iqc.coupled` over every case's
+SLTV blocks (``2^k`` vertex LMIs), with ``--unstacked`` each IPM row a second time with those LMIs
+as separate blocks (not one family, :data:`pipeline.iqc.ipm.STACKED`) and their ratio;
+``--frozen`` prints each case's frozen-parameter lower bound (:mod:`pipeline.iqc.frozen`) and
+gamma over it.
 """
 
 from __future__ import annotations
@@ -69,9 +77,35 @@ def build(name: str):
     return lft, unc, signals
 
 
+_COUPLED, _UNSTACKED = "BENCH_IQC_COUPLED", "BENCH_IQC_UNSTACKED"
+"""Environment variables that make a solve's subprocess couple the blocks / leave the vertex LMIs unstacked."""
+
+
+def _with_options() -> None:
+    """Apply the options the parent set in the environment (:data:`_COUPLED`, :data:`_UNSTACKED`).
+
+    Coupling is what ``analyze(..., couple_blocks=True)`` would do (:func:`pipeline.iqc.coupled.couple`
+    on the multipliers); unstacking renames the tag the IPM looks for, so it finds none.
+    """
+    if os.environ.get(_COUPLED):
+        import pipeline.iqc.analysis as analysis
+        from pipeline.iqc.coupled import couple
+        original = analysis._multipliers
+
+        def coupled(*args, **kwargs):
+            mults, centers, keep, n_q = original(*args, **kwargs)
+            return couple(mults), centers, keep, n_q
+
+        analysis._multipliers = coupled
+    if os.environ.get(_UNSTACKED):
+        from pipeline.iqc import ipm
+        ipm.STACKED = "bench_iqc_unstacked"
+
+
 def run_one(name: str, solver: str, method: str) -> dict:
     from pipeline.iqc import analyze
 
+    _with_options()
     lft, unc, signals = build(name)
     t0 = time.perf_counter()
     res = analyze(lft, unc, solver=solver, signals=signals, method=method)
@@ -186,6 +220,10 @@ def main() -> None:
                     help="only print the operations of one IPM iteration and their least time")
     ap.add_argument("--old", metavar="TREE", help="also run every solve with the checkout at TREE "
                     "(e.g. a git worktree of an earlier commit) and print old / new")
+    ap.add_argument("--coupled", action="store_true", help="add the coupled full-block multiplier")
+    ap.add_argument("--unstacked", action="store_true",
+                    help="with --coupled: each IPM solve again with the vertex LMIs unstacked")
+    ap.add_argument("--frozen", action="store_true", help="print each case's frozen lower bound")
     ap.add_argument("--one", nargs=3, metavar=("CASE", "SOLVER", "METHOD"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.sizes:
@@ -205,8 +243,18 @@ def main() -> None:
     print(head)
     print("-" * len(head))
     for name in args.cases:
+        if args.frozen:
+            bound = frozen_row(name)
         for method, solver in combinations(args.methods, args.solvers):
             new = _run(name, method, solver, args, None)
+            if args.frozen and new and new[2]:
+                print(f"{'frozen':7s} {method:9s} {solver:8s} lower bound {bound:.6f}, gamma / bound "
+                      f"{new[2] / bound:.4f}", flush=True)
+            if args.unstacked and args.coupled and solver == "IPM":
+                flat = _run(name, method, solver, args, None, unstacked=True)
+                if new and flat:
+                    print(f"{'ratio':7s} {method:9s} {solver:8s} unstacked / stacked: total "
+                          f"{flat[0] / new[0]:.2f}x, user CPU {flat[1] / new[1]:.2f}x", flush=True)
             if args.old:
                 old = _run(name, method, solver, args, args.old)
                 if new and old:
@@ -215,12 +263,29 @@ def main() -> None:
                           flush=True)
 
 
-def _run(name: str, method: str, solver: str, args, tree: str | None) -> tuple[float, float] | None:
-    """One solve in a subprocess, its table row printed; (total wall s, user CPU s), or None if it failed.
+def frozen_row(name: str) -> float:
+    """The frozen-parameter lower bound of a case (its row printed)."""
+    from pipeline.iqc.frozen import frozen_bound
+
+    lft, unc, signals = build(name)
+    fb = frozen_bound(lft, unc, signals=signals)
+    print(f"{name:7s} frozen lower bound {fb.gamma:.6f} ({fb.found_by}, {fb.n_evaluated} frozen systems, "
+          f"{fb.seconds:.1f} s)", flush=True)
+    return fb.gamma
+
+
+def _run(name: str, method: str, solver: str, args, tree: str | None,
+         unstacked: bool = False) -> tuple[float, float, float | None] | None:
+    """One solve in a subprocess, its table row printed; (total wall s, user CPU s, gamma), or None if it failed.
 
     ``tree``: the root of another checkout to run instead of this one (``--old``).
     """
-    script, env, label = __file__, dict(os.environ), solver
+    script, env, label = __file__, dict(os.environ), solver + ("+cpl" if args.coupled else "")
+    if args.coupled:
+        env[_COUPLED] = "1"
+    if unstacked:
+        env[_UNSTACKED] = "1"
+        label += " flat"
     if tree:
         script = os.path.join(tree, "benchmarks", "bench_iqc.py")
         env["PYTHONPATH"] = os.pathsep.join([tree, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
@@ -247,7 +312,7 @@ def _run(name: str, method: str, solver: str, args, tree: str | None) -> tuple[f
     print(f"{name:7s} {method:9s} {label:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
           f"{r['solve']:8.2f} {r['verify']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
           f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''}{per})", flush=True)
-    return r["total"], cpu
+    return r["total"], cpu, r["gamma"]
 
 
 if __name__ == "__main__":
