@@ -20,13 +20,13 @@ _BLOCKS = {"a": 2, "b": 1, "c": 1}
 
 
 @contextlib.contextmanager
-def _coupled():
+def _coupled(rates: bool = False):
     """analyze with :func:`couple` applied to its multipliers (the one-line change couple() describes)."""
     original = analysis._multipliers
 
     def with_coupling(*args, **kwargs):
         mults, centers, keep, n_q = original(*args, **kwargs)
-        return couple(mults), centers, keep, n_q
+        return couple(mults, rates=rates), centers, keep, n_q
 
     analysis._multipliers = with_coupling
     try:
@@ -72,6 +72,17 @@ def test_coupling_is_valid_and_never_worse(lft, rate):
     lo, hi = np.array([-0.5, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
     assert res.gamma >= frozen_bound(lft, _descriptions(rate)).gamma
     assert res.gamma >= _simulated_gain(lft, lo, hi, rate)
+
+
+def test_coupling_the_increments_is_valid_and_never_worse(lft):
+    with _coupled():
+        params = analyze(lft, _descriptions(0.2))
+    with _coupled(rates=True):
+        res = analyze(lft, _descriptions(0.2))
+    assert res.verified and "coupled-rates:a,b,c" in res.multipliers
+    assert res.gamma <= params.gamma * (1 + 1e-5)
+    lo, hi = np.array([-0.5, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
+    assert res.gamma >= max(frozen_bound(lft, _descriptions(0.2)).gamma, _simulated_gain(lft, lo, hi, 0.2))
 
 
 def test_coupling_improves_on_the_per_block_scalings(lft):

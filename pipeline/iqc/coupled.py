@@ -16,7 +16,9 @@ lies at a vertex). The IQC is hard and holds for ``tau Delta``, ``tau in [0, 1]`
 contains the centre), so it may be added to the per-block multipliers of the analysis: a sum of
 valid multipliers is valid. With ``Q = D``, ``R = -D``, ``S`` skew and ``D`` block diagonal it
 is the D-G scaling, so the sum is never worse; what it adds are the off-diagonal blocks of
-``Q``, ``S`` and ``R`` that couple different parameters.
+``Q``, ``S`` and ``R`` that couple different parameters. The increment channels of the
+rate-bounded blocks, ``q_i = delta_i eta_i`` with ``|delta_i| <= nu_i``, have the same structure,
+and the same multiplier couples them (``rates``).
 
 :func:`couple` returns the multipliers of :func:`pipeline.iqc.analysis` with this one added; the
 change it needs in ``analysis._multipliers`` is one call (see its docstring).
@@ -45,31 +47,41 @@ class CoupledSLTVMultiplier(Multiplier):
     name : str
         Its name in :attr:`pipeline.iqc.IQCResult.multipliers`.
     blocks : list of SLTVMultiplier
-        The blocks coupled (each with a positive radius).
+        The blocks coupled (each with a positive radius; with ``rates``, a positive rate and a
+        basis longer than 1).
+    rates : bool
+        Couple the increment channels ``(eta, q) = (eta, delta eta)`` of the rate-bounded blocks
+        (``|delta_i| <= nu_i``, the swapping lemma of :mod:`pipeline.iqc.multipliers`) instead of
+        the parameter channels ``(v, w)``: the same vertex conditions hold for ``delta``'s box.
     """
 
-    def __init__(self, name: str, blocks: list[SLTVMultiplier]) -> None:
+    def __init__(self, name: str, blocks: list[SLTVMultiplier], rates: bool = False) -> None:
         super().__init__(name)
-        self.blocks = blocks
-        self.phi_rows = np.concatenate([b.phi_rows for b in blocks])
-        self.theta_cols = np.concatenate([b.theta_cols for b in blocks])
-        self.radius = np.concatenate([np.full(b.r, b.desc.radius) for b in blocks])
-        n = len(self.phi_rows)
+        self.blocks, self.rates = blocks, rates
+        sizes = [b.n_q if rates else b.r for b in blocks]
+        self.radius = np.concatenate([np.full(k, b.desc.rate if rates else b.desc.radius)
+                                      for b, k in zip(blocks, sizes)])
+        n = int(sum(sizes))
         self.Q = cp.Variable((n, n), symmetric=True, name=f"Q_{name}")
         self.S = cp.Variable((n, n), name=f"S_{name}")
         self.R = cp.Variable((n, n), symmetric=True, name=f"R_{name}")
         self.variables = [self.Q, self.S, self.R]
-        edges = np.cumsum([0] + [b.r for b in blocks])
+        edges = np.cumsum([0] + sizes)
         self._diag = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
-        self._vertices = [np.repeat(sig, [b.r for b in blocks])
-                          for sig in itertools.product((-1.0, 1.0), repeat=len(blocks))]
+        self._vertices = [np.repeat(sig, sizes) for sig in itertools.product((-1.0, 1.0), repeat=len(blocks))]
 
     def register(self, aug, sig) -> None:
         return None
 
     def _F(self, aug, sig) -> np.ndarray:
-        return np.vstack([aug.lift(sig.phi(self.phi_rows)),
-                          aug.lift(sig.theta(self.theta_cols)) / self.radius[:, None]])
+        """``[v; w / h]`` (or ``[eta; q / nu]``) of the blocks, stacked, over ``[X; U]``."""
+        if self.rates:
+            v = [aug.next_state(b.f_v) for b in self.blocks]
+            w = [aug.lift(sig.q(b.q_slice)) for b in self.blocks]
+        else:
+            v = [aug.lift(sig.phi(b.phi_rows)) for b in self.blocks]
+            w = [aug.lift(sig.theta(b.theta_cols)) for b in self.blocks]
+        return np.vstack([*v, np.vstack(w) / self.radius[:, None]])
 
     def _Pi(self, Q, S, R):
         if isinstance(Q, np.ndarray):
@@ -91,7 +103,7 @@ class CoupledSLTVMultiplier(Multiplier):
     def constraints(self):
         """The vertex LMIs (tagged for :mod:`pipeline.iqc.ipm` as one family, ``[I; Sigma]' Pi [I; Sigma] >= 0``)
         and ``R_ii <= 0``."""
-        n = len(self.phi_rows)
+        n = len(self.radius)
         Y = np.stack([np.vstack([np.eye(n), np.diag(s)]) for s in self._vertices])
         family = (id(self), Y, self._Pi(self.Q, self.S, self.R))
         out = []
@@ -128,7 +140,7 @@ class CoupledSLTVMultiplier(Multiplier):
         return {"Q": Q, "S": S, "R": R}
 
 
-def couple(mults: list, groups: list[list[str]] | None = None) -> list:
+def couple(mults: list, groups: list[list[str]] | None = None, *, rates: bool = False) -> list:
     """``mults`` with a :class:`CoupledSLTVMultiplier` per group of SLTV blocks added.
 
     Parameters
@@ -139,12 +151,15 @@ def couple(mults: list, groups: list[list[str]] | None = None) -> list:
         Which blocks to couple (each group gets its own multiplier, named ``coupled:<names>``);
         None: one group of every SLTV block. Blocks of zero radius are left out, and a group
         of fewer than two blocks adds nothing.
+    rates : bool
+        Also couple the increment channels of the groups' rate-bounded blocks (a second
+        multiplier per group, ``coupled-rates:<names>``; blocks without increment channels are
+        left out of it).
 
-    The change this needs in :func:`pipeline.iqc.analysis._multipliers`: before its ``q_slice``
-    loop, ``if couple_blocks: mults = couple(mults, groups)`` (an
-    ``analyze(..., couple_blocks=False, couple_groups=None)`` keyword passed down through
-    :func:`pipeline.iqc.analysis.assemble`); the multiplier has no filters and no increment
-    channels, so nothing else changes.
+    The change this needs in :func:`pipeline.iqc.analysis.assemble`: after ``_multipliers``,
+    ``if couple_blocks: mults = couple(mults, groups, rates=...)`` (``analyze`` keywords passed
+    down; ``scratch/analysis_couple.patch`` of the ``table3`` branch). The multipliers have no
+    filters and no increment channels of their own, so nothing else changes.
     """
     sltv = {m.name: m for m in mults if isinstance(m, SLTVMultiplier) and m.desc.radius > 0}
     chosen = [list(sltv)] if groups is None else [list(g) for g in groups]
@@ -154,11 +169,14 @@ def couple(mults: list, groups: list[list[str]] | None = None) -> list:
                           f"{[m.name for m in mults]}")
     out = list(mults)
     for group in chosen:
-        blocks = [sltv[n] for n in group if n in sltv]
-        if len(blocks) < 2:
-            continue
-        if len(blocks) > MAX_BLOCKS:
-            raise ConfigError(f"{len(blocks)} SLTV blocks in one coupled group: the full-block multiplier "
-                              f"needs 2^k vertex LMIs, at most 2^{MAX_BLOCKS}; split the group")
-        out.append(CoupledSLTVMultiplier("coupled:" + ",".join(b.name for b in blocks), blocks))
+        for kind in ("parameters", "rates") if rates else ("parameters",):
+            blocks = [sltv[n] for n in group if n in sltv and (kind == "parameters" or sltv[n].n_q)]
+            if len(blocks) < 2:
+                continue
+            if len(blocks) > MAX_BLOCKS:
+                raise ConfigError(f"{len(blocks)} SLTV blocks in one coupled group: the full-block "
+                                  f"multiplier needs 2^k vertex LMIs, at most 2^{MAX_BLOCKS}; split the group")
+            prefix = "coupled:" if kind == "parameters" else "coupled-rates:"
+            out.append(CoupledSLTVMultiplier(prefix + ",".join(b.name for b in blocks), blocks,
+                                             rates=kind == "rates"))
     return out
