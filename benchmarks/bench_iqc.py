@@ -88,15 +88,18 @@ def _with_options() -> None:
     on the multipliers); unstacking renames the tag the IPM looks for, so it finds none.
     """
     if os.environ.get(_COUPLED):
-        import pipeline.iqc.analysis as analysis
+        import importlib
+
+        from pipeline.iqc.analysis import assemble
         from pipeline.iqc.coupled import couple
-        original = analysis._multipliers
+        home = importlib.import_module(assemble.__module__)    # where assemble finds _multipliers
+        original = home._multipliers
 
         def coupled(*args, **kwargs):
             mults, centers, keep, n_q = original(*args, **kwargs)
             return couple(mults), centers, keep, n_q
 
-        analysis._multipliers = coupled
+        home._multipliers = coupled
     if os.environ.get(_UNSTACKED):
         from pipeline.iqc import ipm
         ipm.STACKED = "bench_iqc_unstacked"

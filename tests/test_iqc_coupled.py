@@ -4,6 +4,7 @@ parallel-pole basis of the rate-bounded SLTV multiplier (``SLTV.poles``)."""
 from __future__ import annotations
 
 import contextlib
+import importlib
 
 import numpy as np
 import pytest
@@ -21,18 +22,23 @@ _BLOCKS = {"a": 2, "b": 1, "c": 1}
 
 @contextlib.contextmanager
 def _coupled(rates: bool = False):
-    """analyze with :func:`couple` applied to its multipliers (the one-line change couple() describes)."""
-    original = analysis._multipliers
+    """analyze with :func:`couple` applied to its multipliers (the one-line change couple() describes).
+
+    ``_multipliers`` is patched in the module that defines ``assemble`` (pipeline.iqc.analysis on
+    this branch, pipeline.iqc.assembly where the analysis is split).
+    """
+    home = importlib.import_module(analysis.assemble.__module__)
+    original = home._multipliers
 
     def with_coupling(*args, **kwargs):
         mults, centers, keep, n_q = original(*args, **kwargs)
         return couple(mults, rates=rates), centers, keep, n_q
 
-    analysis._multipliers = with_coupling
+    home._multipliers = with_coupling
     try:
         yield
     finally:
-        analysis._multipliers = original
+        home._multipliers = original
 
 
 def _descriptions(rate):
