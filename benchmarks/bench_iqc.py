@@ -19,6 +19,8 @@ Usage::
     python benchmarks/bench_iqc.py --floor --cases large case   # the IPM's arithmetic floor
     python benchmarks/bench_iqc.py --solvers IPM --methods frequency --cases small medium \
         --coupled --unstacked --frozen     # coupled blocks; vertex LMIs stacked or not; lower bound
+    python benchmarks/bench_iqc.py --solvers IPM --methods frequency --cases --model m6.pkl \
+        --pole 0.9 --coupled --frozen  # a study model (see build_model), coupled, its lower bound
     git worktree add /tmp/old_tree <commit>             # then, old and new in the same sitting:
     python benchmarks/bench_iqc.py --solvers IPM --methods frequency --cases case --old /tmp/old_tree
 
@@ -77,45 +79,58 @@ def build(name: str):
     return lft, unc, signals
 
 
-_COUPLED, _UNSTACKED = "BENCH_IQC_COUPLED", "BENCH_IQC_UNSTACKED"
-"""Environment variables that make a solve's subprocess couple the blocks / leave the vertex LMIs unstacked."""
+def build_model(path: str, basis_length: int, pole: float):
+    """The LFT, descriptions, signal IQCs and analysis settings of a study model saved at ``path``.
 
-
-def _with_options() -> None:
-    """Apply the options the parent set in the environment (:data:`_COUPLED`, :data:`_UNSTACKED`).
-
-    Coupling is what ``analyze(..., couple_blocks=True)`` would do (:func:`pipeline.iqc.coupled.couple`
-    on the multipliers); unstacking renames the tag the IPM looks for, so it finds none.
+    The file is a pickle of a dict: ``closed`` (the closed-loop :class:`lftgym.LFT` the study's IQC
+    stage analyses), ``bounds`` (``{block: {"range": (lo, hi), "rate": nu}}``, the SLTV data
+    bounds), ``white_channels``, ``omega`` and ``poles`` (the banded-white signal IQC) and the
+    study's ``grid``, ``eps`` and ``max_rounds``. Every block gets the rate-bounded SLTV multiplier
+    with ``basis_length`` and ``pole``.
     """
-    if os.environ.get(_COUPLED):
-        import importlib
+    import pickle
 
-        from pipeline.iqc.analysis import assemble
-        from pipeline.iqc.coupled import couple
-        home = importlib.import_module(assemble.__module__)    # where assemble finds _multipliers
-        original = home._multipliers
+    from pipeline.iqc import SLTV, BandedWhite
 
-        def coupled(*args, **kwargs):
-            mults, centers, keep, n_q = original(*args, **kwargs)
-            return couple(mults), centers, keep, n_q
-
-        home._multipliers = coupled
-    if os.environ.get(_UNSTACKED):
-        from pipeline.iqc import ipm
-        ipm.STACKED = "bench_iqc_unstacked"
+    with open(path, "rb") as f:
+        model = pickle.load(f)
+    unc = {n: SLTV(tuple(b["range"]), rate=b["rate"], basis_length=basis_length, pole=pole)
+           for n, b in model["bounds"].items()}
+    signals = [BandedWhite(channels=list(model["white_channels"]), omega=model["omega"],
+                           poles=tuple(model["poles"]))]
+    settings = {k: model[k] for k in ("grid", "eps", "max_rounds")}
+    return model["closed"], unc, signals, settings
 
 
-def run_one(name: str, solver: str, method: str) -> dict:
+def _case(name: str, args):
+    """``(lft, descriptions, signals, analysis settings)`` of a named case or of ``--model``."""
+    if name == "model":
+        return build_model(args.model, args.basis_length, args.pole)
+    return (*build(name), {})
+
+
+def _coupling(args):
+    """``analyze``'s ``coupled`` keyword from ``--coupled`` (all blocks, or groups ``a,b/c,d``)."""
+    if args.coupled is None:
+        return False
+    return True if args.coupled == "all" else [g.split(",") for g in args.coupled.split("/")]
+
+
+def run_one(name: str, solver: str, method: str, args) -> dict:
     from pipeline.iqc import analyze
 
-    _with_options()
-    lft, unc, signals = build(name)
+    if args.unstacked:      # the IPM looks for a tag no constraint carries: the vertex LMIs one by one
+        from pipeline.iqc import ipm
+        ipm.STACKED = "bench_iqc_unstacked"
+    lft, unc, signals, settings = _case(name, args)
     t0 = time.perf_counter()
-    res = analyze(lft, unc, solver=solver, signals=signals, method=method)
+    res = analyze(lft, unc, solver=solver, signals=signals, method=method, coupled=_coupling(args),
+                  **settings)
     return dict(gamma=res.gamma, verified=res.verified, status=res.status, dim=res.lmi_dim,
                 nvar=res.n_variables, asm=res.assembly_time, solve=res.solve_time,
                 verify=res.verify_time, total=time.perf_counter() - t0, nfreq=res.n_frequencies,
-                solver_status=res.solver_status, iterations=res.ipm_iterations)
+                solver_status=res.solver_status, iterations=res.ipm_iterations,
+                multiplier=res.multiplier)
 
 
 def sizes(name: str) -> str:
@@ -211,7 +226,7 @@ def _limit_memory(gb: float) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", nargs="+", default=["tiny", "small", "medium", "large"], choices=list(CASES))
+    ap.add_argument("--cases", nargs="*", default=["tiny", "small", "medium", "large"], choices=list(CASES))
     ap.add_argument("--solvers", nargs="+", default=["IPM", "CLARABEL", "SCS"],
                     help="IPM (pipeline.iqc.ipm) runs the frequency route only; it is skipped for kyp")
     ap.add_argument("--methods", nargs="+", default=["kyp", "frequency"], choices=["kyp", "frequency"])
@@ -223,7 +238,13 @@ def main() -> None:
                     help="only print the operations of one IPM iteration and their least time")
     ap.add_argument("--old", metavar="TREE", help="also run every solve with the checkout at TREE "
                     "(e.g. a git worktree of an earlier commit) and print old / new")
-    ap.add_argument("--coupled", action="store_true", help="add the coupled full-block multiplier")
+    ap.add_argument("--coupled", nargs="?", const="all", metavar="GROUPS",
+                    help="add the coupled full-block multiplier (analyze(coupled=...)): over all SLTV "
+                    "blocks, or over groups given as a,b/c,d")
+    ap.add_argument("--model", metavar="FILE", help="add the case 'model': a study model saved as "
+                    "build_model describes")
+    ap.add_argument("--basis-length", type=int, default=2, help="--model: SLTV basis length L")
+    ap.add_argument("--pole", type=float, default=-0.5, help="--model: SLTV basis pole")
     ap.add_argument("--unstacked", action="store_true",
                     help="with --coupled: each IPM solve again with the vertex LMIs unstacked")
     ap.add_argument("--frozen", action="store_true", help="print each case's frozen lower bound")
@@ -239,15 +260,17 @@ def main() -> None:
             print(floor(name, rate))
         return
     if args.one:
-        print(json.dumps(run_one(*args.one)))
+        print(json.dumps(run_one(*args.one, args)))
         return
+    if args.model:
+        args.cases = [*args.cases, "model"]
     head = (f"{'case':7s} {'method':9s} {'solver':8s} {'dim':>4s} {'nvar':>6s} {'asm s':>7s} "
             f"{'solve s':>8s} {'check s':>8s} {'total s':>8s} {'gamma':>10s}  status")
     print(head)
     print("-" * len(head))
     for name in args.cases:
         if args.frozen:
-            bound = frozen_row(name)
+            bound = frozen_row(name, args)
         for method, solver in combinations(args.methods, args.solvers):
             new = _run(name, method, solver, args, None)
             if args.frozen and new and new[2]:
@@ -266,11 +289,11 @@ def main() -> None:
                           flush=True)
 
 
-def frozen_row(name: str) -> float:
+def frozen_row(name: str, args) -> float:
     """The frozen-parameter lower bound of a case (its row printed)."""
     from pipeline.iqc.frozen import frozen_bound
 
-    lft, unc, signals = build(name)
+    lft, unc, signals, _ = _case(name, args)
     fb = frozen_bound(lft, unc, signals=signals)
     print(f"{name:7s} frozen lower bound {fb.gamma:.6f} ({fb.found_by}, {fb.n_evaluated} frozen systems, "
           f"{fb.seconds:.1f} s)", flush=True)
@@ -284,16 +307,19 @@ def _run(name: str, method: str, solver: str, args, tree: str | None,
     ``tree``: the root of another checkout to run instead of this one (``--old``).
     """
     script, env, label = __file__, dict(os.environ), solver + ("+cpl" if args.coupled else "")
-    if args.coupled:
-        env[_COUPLED] = "1"
+    options = ["--basis-length", str(args.basis_length), "--pole", repr(args.pole)]
+    options += ["--model", args.model] if args.model else []
+    options += ["--coupled", args.coupled] if args.coupled else []
+    if tree:        # an older checkout's bench_iqc knows the named cases alone
+        options = []
     if unstacked:
-        env[_UNSTACKED] = "1"
+        options.append("--unstacked")
         label += " flat"
     if tree:
         script = os.path.join(tree, "benchmarks", "bench_iqc.py")
         env["PYTHONPATH"] = os.pathsep.join([tree, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         label = "old " + solver
-    cmd = [sys.executable, script, "--one", name, solver, method]
+    cmd = [sys.executable, script, "--one", name, solver, method, *options]
     t0, cpu0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env,
@@ -314,7 +340,8 @@ def _run(name: str, method: str, solver: str, args, tree: str | None,
     per = f", {its} its, {r['solve'] / its:.3f} s/it" if its else ""
     print(f"{name:7s} {method:9s} {label:8s} {r['dim']:4d} {r['nvar']:6d} {r['asm']:7.2f} "
           f"{r['solve']:8.2f} {r['verify']:8.2f} {r['total']:8.2f} {gamma:>10s}  {r['status']} "
-          f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''}{per})", flush=True)
+          f"({r['solver_status']}{', %d freqs' % r['nfreq'] if r['nfreq'] else ''}{per}"
+          f"{', ' + r['multiplier'] if r.get('multiplier') else ''}, user CPU {cpu:.1f} s)", flush=True)
     return r["total"], cpu, r["gamma"]
 
 

@@ -3,13 +3,9 @@ parallel-pole basis of the rate-bounded SLTV multiplier (``SLTV.poles``)."""
 
 from __future__ import annotations
 
-import contextlib
-import importlib
-
 import numpy as np
 import pytest
 
-import pipeline.iqc.analysis as analysis
 from lftgym.errors import ConfigError
 from pipeline.iqc import SLTV, analyze
 from pipeline.iqc.coupled import CoupledSLTVMultiplier, couple
@@ -18,27 +14,6 @@ from pipeline.iqc.frozen import frozen_bound
 from pipeline.iqc.multipliers import SLTVMultiplier
 
 _BLOCKS = {"a": 2, "b": 1, "c": 1}
-
-
-@contextlib.contextmanager
-def _coupled(rates: bool = False):
-    """analyze with :func:`couple` applied to its multipliers (the one-line change couple() describes).
-
-    ``_multipliers`` is patched in the module that defines ``assemble`` (pipeline.iqc.analysis on
-    this branch, pipeline.iqc.assembly where the analysis is split).
-    """
-    home = importlib.import_module(analysis.assemble.__module__)
-    original = home._multipliers
-
-    def with_coupling(*args, **kwargs):
-        mults, centers, keep, n_q = original(*args, **kwargs)
-        return couple(mults, rates=rates), centers, keep, n_q
-
-    home._multipliers = with_coupling
-    try:
-        yield
-    finally:
-        home._multipliers = original
 
 
 def _descriptions(rate):
@@ -71,9 +46,9 @@ def _simulated_gain(lft, lo, hi, rate, seed=7, B=64, T=120) -> float:
 @pytest.mark.parametrize("rate", [None, 0.2])
 def test_coupling_is_valid_and_never_worse(lft, rate):
     plain = analyze(lft, _descriptions(rate))
-    with _coupled():
-        res = analyze(lft, _descriptions(rate))
+    res = analyze(lft, _descriptions(rate), coupled=True)
     assert plain.verified and res.verified
+    assert plain.multiplier == "per-block" and res.multiplier == "per-block + coupled:a,b,c"
     assert res.gamma <= plain.gamma * (1 + 1e-5)              # a superset of multipliers (solver accuracy)
     lo, hi = np.array([-0.5, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
     assert res.gamma >= frozen_bound(lft, _descriptions(rate)).gamma
@@ -81,10 +56,8 @@ def test_coupling_is_valid_and_never_worse(lft, rate):
 
 
 def test_coupling_the_increments_is_valid_and_never_worse(lft):
-    with _coupled():
-        params = analyze(lft, _descriptions(0.2))
-    with _coupled(rates=True):
-        res = analyze(lft, _descriptions(0.2))
+    params = analyze(lft, _descriptions(0.2), coupled=True)
+    res = analyze(lft, _descriptions(0.2), coupled=True, coupled_rates=True)
     assert res.verified and "coupled-rates:a,b,c" in res.multipliers
     assert res.gamma <= params.gamma * (1 + 1e-5)
     lo, hi = np.array([-0.5, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
@@ -94,8 +67,7 @@ def test_coupling_the_increments_is_valid_and_never_worse(lft):
 def test_coupling_improves_on_the_per_block_scalings(lft):
     # seed 4, arbitrary variation: 0.5952 per block, 0.5669 coupled (KYP, Clarabel)
     plain = analyze(lft, _descriptions(None))
-    with _coupled():
-        res = analyze(lft, _descriptions(None))
+    res = analyze(lft, _descriptions(None), coupled=True)
     assert res.gamma < 0.97 * plain.gamma
     found = res.multipliers["coupled:a,b,c"]
     Q, S, R = found["Q"], found["S"], found["R"]
@@ -147,8 +119,30 @@ def test_poles_are_checked():
 
 def test_interior_point_method_on_the_stacked_vertex_lmis_matches_clarabel(lft):
     # the IPM imposes the 8 vertex LMIs as one block (ipm.STACKED); Clarabel sees them one by one
-    with _coupled():
-        kyp = analyze(lft, _descriptions(0.2))
-        freq = analyze(lft, _descriptions(0.2), method="frequency", solver="IPM")
+    kyp = analyze(lft, _descriptions(0.2), coupled=True)
+    freq = analyze(lft, _descriptions(0.2), method="frequency", solver="IPM", coupled=True)
     assert kyp.verified and freq.verified
     assert freq.gamma == pytest.approx(kyp.gamma, rel=2e-3)     # grid refinement and back-off
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_coupled_gamma_sits_between_the_frozen_bound_and_the_per_block_gamma(seed):
+    # a family of small LFTs, rate-bounded blocks: frozen lower bound <= coupled <= per-block
+    small = random_lft(3, _BLOCKS, 1, 1, seed=seed, contraction=0.8)
+    plain = analyze(small, _descriptions(0.1))
+    res = analyze(small, _descriptions(0.1), coupled=[["a", "b", "c"]])
+    assert plain.verified and res.verified and res.coupling == ("coupled:a,b,c",)
+    assert res.gamma <= plain.gamma * (1 + 1e-5)              # a superset of multipliers (solver accuracy)
+    assert res.gamma >= frozen_bound(small, _descriptions(0.1)).gamma
+
+
+def test_coupled_groups_and_settings_are_checked(lft):
+    two = analyze(lft, _descriptions(0.2), coupled=[["a", "b"], ["c"]])
+    assert two.coupling == ("coupled:a,b",) and "coupled:a,b" in two.summary()["multiplier"]
+    for bad in ("a,b", [["a", 1]], 1, ["a", "b"]):
+        with pytest.raises(ConfigError, match="coupled must be"):
+            analyze(lft, _descriptions(0.2), coupled=bad)
+    with pytest.raises(ConfigError, match="coupled_rates"):
+        analyze(lft, _descriptions(0.2), coupled=True, coupled_rates="yes")
+    with pytest.raises(ConfigError, match="not blocks"):
+        analyze(lft, _descriptions(0.2), coupled=[["a", "x"]])

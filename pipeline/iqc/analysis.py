@@ -26,6 +26,7 @@ from lftgym.errors import ConfigError, ShapeError
 from lftgym.lft import LFT
 from lftgym.statespace import StateSpace
 from pipeline.iqc.assembly import assemble
+from pipeline.iqc.coupled import CoupledSLTVMultiplier
 from pipeline.iqc.frequency_route import run_frequency
 from pipeline.iqc.hinf import hinf_norm
 from pipeline.iqc.kyp_route import run_kyp
@@ -50,6 +51,18 @@ def _check_settings(eps, grid, max_rounds) -> None:
                               f"max_rounds=8); got {value!r}")
 
 
+def _check_coupling(coupled, coupled_rates) -> None:
+    """Raise :class:`ConfigError` for a ``coupled`` that is neither a bool nor a list of groups of names."""
+    groups_ok = (not isinstance(coupled, (bool, str)) and isinstance(coupled, Sequence)
+                 and all(not isinstance(g, str) and isinstance(g, Sequence)
+                         and all(isinstance(n, str) for n in g) for g in coupled))
+    if not (isinstance(coupled, bool) or groups_ok):
+        raise ConfigError(f"coupled must be True, False or a list of groups of SLTV block names, "
+                          f"e.g. [['p', 'q'], ['phi', 'theta']]; got {coupled!r}")
+    if not isinstance(coupled_rates, bool):
+        raise ConfigError(f"coupled_rates must be True or False; got {coupled_rates!r}")
+
+
 def _check_data(lft: LFT, uncertainties) -> None:
     """Raise :class:`ConfigError` for non-finite data or data beyond :data:`DATA_LIMIT`."""
     values = {"the LFT matrix G": np.asarray(lft.G, dtype=float)}
@@ -70,6 +83,7 @@ def _check_data(lft: LFT, uncertainties) -> None:
 def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performance: L2Gain | None = None,
             solver: str = "CLARABEL", *, signals: Sequence[BandedWhite] = (), method: str = "kyp",
             eps: float = 1e-6, solver_options: dict | None = None, grid: int = 24, max_rounds: int = 8,
+            coupled: bool | Sequence[Sequence[str]] = False, coupled_rates: bool = False,
             verbose: bool = False) -> IQCResult:
     """Upper bound gamma on the robust l2 gain of ``lft`` (an SDP in cvxpy, certificate checked).
 
@@ -105,6 +119,15 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
         ``2 gamma^2 + 1``, and a gamma verified so says by how much it was raised (``message``).
     solver_options : dict, optional
         Passed to ``cvxpy.Problem.solve`` (or to :func:`pipeline.iqc.ipm.solve_grid`).
+    coupled : bool or list of lists of block names
+        Default False: per-block multipliers only (D-G scalings, and the rate-bounded
+        multiplier of each SLTV block with a rate). True adds the full-block multiplier of
+        :mod:`pipeline.iqc.coupled` over all SLTV blocks (``2^k`` vertex LMIs for ``k`` blocks,
+        at most :data:`~pipeline.iqc.coupled.MAX_BLOCKS`); a list of groups adds one per group.
+        A sum of valid multipliers, so never a larger gamma than without (up to the solver's
+        accuracy), at the cost of larger solves.
+    coupled_rates : bool
+        With ``coupled``, also couple the increment channels of the rate-bounded blocks.
 
     Returns
     -------
@@ -122,9 +145,11 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
     solver = check_solver(solver, method)
     _check_settings(eps, grid, max_rounds)
     _check_data(lft, uncertainties)
+    _check_coupling(coupled, coupled_rates)
     base = dict(solver=solver, method=method)
     scale = performance_scale(lft, uncertainties, performance)
-    assembled = assemble(scale_outputs(lft, 1.0 / scale), uncertainties, performance, signals)
+    assembled = assemble(scale_outputs(lft, 1.0 / scale), uncertainties, performance, signals,
+                         coupled=coupled, coupled_rates=coupled_rates)
     if assembled is None:
         return IQCResult(gamma=math.inf, verified=False, status="unstable nominal", **base,
                          message="the LFT at the centre of the parameter bounds is not Schur stable")
@@ -135,8 +160,9 @@ def analyze(lft: LFT, uncertainties: Mapping[str, SLTV | NormBounded], performan
         result = run_frequency(aug, mults, terms, cons, solver, solver_options, eps, grid, max_rounds,
                                 verbose, t0, base)
     unscale = lambda g: None if g is None else g * scale  # noqa: E731
+    coupling = tuple(m.name for m in mults if isinstance(m, CoupledSLTVMultiplier))
     return replace(result, gamma=unscale(result.gamma), gamma_solver=unscale(result.gamma_solver),
-                   output_scale=scale)
+                   output_scale=scale, coupling=coupling)
 
 
 def performance_scale(lft: LFT, uncertainties: Mapping, performance: L2Gain | None = None) -> float:

@@ -10,6 +10,7 @@ import numpy as np
 
 from lftgym.errors import ConfigError, ShapeError
 from lftgym.lft import LFT
+from pipeline.iqc.coupled import couple
 from pipeline.iqc.kyp import Augmented, PlantSignals
 from pipeline.iqc.multipliers import BandedWhiteMultiplier, NormBoundedMultiplier, SLTVMultiplier
 from pipeline.iqc.uncertainty import SLTV, BandedWhite, L2Gain, NormBounded
@@ -133,9 +134,13 @@ def numeric_terms_and_problems(mults, aug):
 
 
 def assemble(lft: LFT, uncertainties: Mapping, performance: L2Gain | None = None,
-             signals: Sequence[BandedWhite] = ()):
+             signals: Sequence[BandedWhite] = (), *, coupled: bool | Sequence[Sequence[str]] = False,
+             coupled_rates: bool = False):
     """Validate the inputs and build the augmented system, multipliers, LMI terms and constraints.
 
+    ``coupled`` adds the full-block multiplier of :mod:`pipeline.iqc.coupled` over the SLTV
+    blocks (True: one group of all of them; a list of lists of block names: one per group), and
+    ``coupled_rates`` one over their increment channels too (:func:`pipeline.iqc.coupled.couple`).
     Returns ``(aug, multipliers, terms, constraints)``, or None when the re-centred nominal is
     not Schur stable. Used by :func:`pipeline.iqc.analysis.analyze`; handy to size a problem without solving it.
     """
@@ -145,6 +150,8 @@ def assemble(lft: LFT, uncertainties: Mapping, performance: L2Gain | None = None
         raise ConfigError("uncertainties must map block names to SLTV / NormBounded descriptions")
     inputs, outputs = (performance or L2Gain()).resolve(lft.nu, lft.ny)
     mults, centers, keep, n_q = _multipliers(lft, uncertainties, inputs, signals)
+    if coupled is not False:
+        mults = couple(mults, None if coupled is True else coupled, rates=coupled_rates)
     sig = PlantSignals(recentre(lft, centers), keep, n_q, inputs, outputs)
     if sig.nx and np.max(np.abs(np.linalg.eigvals(sig.A))) >= 1.0:
         return None

@@ -20,8 +20,8 @@ is the D-G scaling, so the sum is never worse; what it adds are the off-diagonal
 rate-bounded blocks, ``q_i = delta_i eta_i`` with ``|delta_i| <= nu_i``, have the same structure,
 and the same multiplier couples them (``rates``).
 
-:func:`couple` returns the multipliers of :func:`pipeline.iqc.analysis` with this one added; the
-change it needs in ``analysis._multipliers`` is one call (see its docstring).
+:func:`couple` returns the multipliers of :func:`pipeline.iqc.assembly.assemble` with this one
+added; ``analyze(..., coupled=True)`` uses it.
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def couple(mults: list, groups: list[list[str]] | None = None, *, rates: bool = 
     Parameters
     ----------
     mults : list
-        The multipliers of :func:`pipeline.iqc.analysis.assemble`.
+        The multipliers of :func:`pipeline.iqc.assembly.assemble`.
     groups : list of lists of block names, optional
         Which blocks to couple (each group gets its own multiplier, named ``coupled:<names>``);
         None: one group of every SLTV block. Blocks of zero radius are left out, and a group
@@ -156,10 +156,8 @@ def couple(mults: list, groups: list[list[str]] | None = None, *, rates: bool = 
         multiplier per group, ``coupled-rates:<names>``; blocks without increment channels are
         left out of it).
 
-    The change this needs in :func:`pipeline.iqc.analysis.assemble`: after ``_multipliers``,
-    ``if couple_blocks: mults = couple(mults, groups, rates=...)`` (``analyze`` keywords passed
-    down; ``scratch/analysis_couple.patch`` of the ``table3`` branch). The multipliers have no
-    filters and no increment channels of their own, so nothing else changes.
+    The multipliers added have no filters and no increment channels of their own, so the
+    others' channel layout does not change.
     """
     sltv = {m.name: m for m in mults if isinstance(m, SLTVMultiplier) and m.desc.radius > 0}
     chosen = [list(sltv)] if groups is None else [list(g) for g in groups]

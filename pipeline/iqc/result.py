@@ -50,6 +50,10 @@ class IQCResult:
     output_scale : float
         The factor the performance outputs were divided by before solving
         (:func:`~pipeline.iqc.analysis.performance_scale`); ``gamma`` and ``gamma_solver`` are in the original units.
+    coupling : tuple of str
+        The coupled multipliers the analysis added (``analyze(coupled=...)``; names
+        ``coupled:<blocks>`` and ``coupled-rates:<blocks>``, also keys of ``multipliers``); empty
+        when it used the per-block multipliers only.
     """
 
     gamma: float | None
@@ -71,6 +75,12 @@ class IQCResult:
     multipliers: dict = field(default_factory=dict)
     message: str = ""
     output_scale: float = 1.0
+    coupling: tuple[str, ...] = ()
+
+    @property
+    def multiplier(self) -> str:
+        """Which multiplier certified gamma, in words: ``"per-block"`` or ``"per-block + coupled:..."``."""
+        return " + ".join(("per-block", *self.coupling))
 
     @property
     def above_grid_solution(self) -> bool:
@@ -81,10 +91,11 @@ class IQCResult:
 
     def summary(self) -> dict:
         """The entry a study reports: gamma, verified, status, message, LMI size, the grid
-        solution's gamma (``gamma_grid``), the back-off and :attr:`above_grid_solution`."""
+        solution's gamma (``gamma_grid``), the back-off, :attr:`above_grid_solution` and :attr:`multiplier`."""
         return {"gamma": self.gamma, "verified": self.verified, "status": self.status,
                 "message": self.message, "lmi_dim": self.lmi_dim, "gamma_grid": self.gamma_solver,
-                "backoff": self.backoff, "above_grid_solution": self.above_grid_solution}
+                "backoff": self.backoff, "above_grid_solution": self.above_grid_solution,
+                "multiplier": self.multiplier}
 
 
 def finish_result(nvar: int, aug, status, msg, t_build, t_solve, base, **extra) -> IQCResult:
