@@ -310,8 +310,6 @@ def _run(name: str, method: str, solver: str, args, tree: str | None,
     options = ["--basis-length", str(args.basis_length), "--pole", repr(args.pole)]
     options += ["--model", args.model] if args.model else []
     options += ["--coupled", args.coupled] if args.coupled else []
-    if tree:        # an older checkout's bench_iqc knows the named cases alone
-        options = []
     if unstacked:
         options.append("--unstacked")
         label += " flat"

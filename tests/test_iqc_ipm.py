@@ -168,6 +168,20 @@ def test_warm_start_on_a_refined_grid_reaches_the_cold_optimum_in_fewer_iteratio
     assert warm.iterations < cold.iterations
 
 
+def test_an_iterate_that_no_longer_moves_is_reported_stalled_after_stall_iterations(monkeypatch):
+    lft = random_lft(6, {"a": 3, "b": 2, "E": 3}, 3, 2, seed=7)
+    unc = {"a": SLTV((-1, 1), rate=0.2), "b": SLTV((-0.5, 1.0)), "E": NormBounded(0.2, shape=(2, 2))}
+    aug, _, terms, cons = assemble(lft, unc, signals=[BandedWhite(channels=[2])])
+    problem = ipm.GridTemplate(aug, terms, cons, 1e-6).problem(fd.responses(aug, fd.initial_grid(aug, 24)))
+    near = ipm.solve_grid(problem, gap_tol=1e-3)           # primal feasible, gap far above 100 gap_tol
+    assert near.status == "optimal"
+    monkeypatch.setattr(ipm, "_max_step", lambda factor, direction: 0.0)   # every step length 0
+    frozen = ipm.solve_grid(problem, start=near.last, stall=5)
+    # the gap cannot close: stopped at the first check (5 iterations after the first), the point unmoved
+    assert frozen.status == "stalled" and frozen.iterations == 6
+    assert frozen.gamma2 == near.gamma2 and np.array_equal(frozen.x, near.x)
+
+
 def test_back_off_bisection_finds_the_smallest_back_off_that_holds():
     # no uncertainty: the FDI holds iff gamma2 >= ||G||^2 (normalised), so which back-offs hold is
     # known; the bisection must pick the same one as checking them all in order

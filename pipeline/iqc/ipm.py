@@ -486,6 +486,10 @@ def _cold_start(P: GridProblem) -> Iterate:
                    np.full(len(P.a0), scale_p), np.full(len(P.a0), 10.0))
 
 
+STILL_STEP = 1e-2
+"""Step length below which an iteration of :func:`solve_grid` counts as not moving the iterate."""
+
+
 def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
                max_iterations: int = 80, stall: int = 10, verbose: bool = False,
                start: Iterate | None = None, restart_gap: float = 1e-1) -> IPMResult:
@@ -494,8 +498,12 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
     Stops when the primal residual is below ``tol`` and either the relative duality gap is below
     ``gap_tol`` or the gap (below ``100 gap_tol``) has stopped halving over three iterations;
     reports "infeasible" when the primal residual has not shrunk by 10 % over ``stall``
-    iterations. Only the primal point is used (and verified), so the dual residual, which floors
-    near the optimum of the larger grids, is reported but not required to vanish.
+    iterations, and "stalled" (with the point, as after ``max_iterations``) when the primal residual
+    is below ``tol`` and both step lengths have stayed below :data:`STILL_STEP` for ``stall``
+    iterations: the iterate no longer moves (on the m = 6 UAS loop with the coupled multiplier,
+    the last round's finishing solve ran to ``max_iterations`` so, at a gap of 1.2e-4). Only the
+    primal point is used (and verified), so the dual residual, which floors near the optimum of
+    the larger grids, is reported but not required to vanish.
 
     ``start``: a point to start from (a refinement round starts from :attr:`IPMResult.restart`
     of the last, :meth:`Iterate.extended` to the new grid), else the cold start ``S = s_0 I``,
@@ -507,7 +515,7 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
     P, n = problem, problem.n_var
     start = start or _cold_start(P)
     x, S, Z, s, z = start.x, start.S, start.Z, start.s, start.z
-    restart, ap, ad = None, 0.0, 0.0
+    restart, ap, ad, still = None, 0.0, 0.0, 0
     norm_b = 1.0 + max(np.linalg.norm(b.base) for b in P.blocks)
     gaps, history = [], []
     Ax = [b.base + b.apply(x) for b in P.blocks]        # B + A(x), then updated with each step
@@ -541,6 +549,8 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
             return _done(P, "optimal", x, it, t_start,
                          f"relative gap {gap:.1e}, dual residual {dual_residual():.1e}",
                          restart, Iterate(x, S, Z, s, z))
+        if res_p < tol and still >= stall:
+            break                                   # the iterate no longer moves: "stalled" below
         LiS = [_inverse_factor(Si) for Si in S]
         LiZ = [_inverse_factor(Zi) for Zi in Z]
         Sinv = [_herm(np.conj(np.swapaxes(Li, 1, 2)) @ Li) for Li in LiS]
@@ -588,11 +598,12 @@ def solve_grid(problem: GridProblem, tol: float = 1e-7, gap_tol: float = 1e-6,
         x, S, s = x + ap * dx, S_new, s + ap * ds
         Ax = [A + ap * a for A, a in zip(Ax, Adx)]
         Z, z = Z_new, z + ad * dz
+        still = still + 1 if max(ap, ad) < STILL_STEP else 0
     status = "infeasible" if res_p > 1e-6 else "stalled"
-    msg = (f"the primal residual {res_p:.2e} did not vanish in {max_iterations} iterations: the grid "
+    msg = (f"the primal residual {res_p:.2e} did not vanish in {it} iterations: the grid "
            f"LMIs appear infeasible" if status == "infeasible" else
-           f"relative gap {gap:.2e}, dual residual {dual_residual():.2e} after {max_iterations} iterations")
-    return _done(P, status, x if status == "stalled" else None, max_iterations, t_start, msg)
+           f"relative gap {gap:.2e}, dual residual {dual_residual():.2e} after {it} iterations")
+    return _done(P, status, x if status == "stalled" else None, it, t_start, msg)
 
 
 def _done(P: GridProblem, status: str, x, iterations: int, start: float, message: str = "",
