@@ -225,6 +225,16 @@ def test_table_iii_names_the_gammas_verified_above_their_grid_optimum(tmp_path):
     assert "Gammas verified only above" not in plain
 
 
+def test_table_iii_says_which_multipliers_certified_each_m(tmp_path):
+    res = results()
+    for key, entry in res["iqc"].items():
+        entry["multiplier"] = "per-block + coupled:p,q" if key.startswith("6-") else "per-block"
+    text = write_report(res, load_config(quick=True), tmp_path, quick=True)["md"].read_text()
+    assert "Multipliers: m = 0: per-block; m = 6: per-block + coupled:p,q (iqc.coupled" in text
+    assert "Multipliers:" not in write_report(results(), load_config(quick=True), tmp_path / "plain",
+                                              quick=True)["md"].read_text()
+
+
 def test_finding_iv_blames_a_loose_verification_not_the_solver():
     res = results()
     res["iqc"]["0-nominal"] |= {"above_grid_solution": True, "gamma_grid": 88.5}

@@ -30,7 +30,7 @@ def _signals(white_channels: Sequence[int], omega: float, poles: Sequence[float]
 def analyze_closed_loop(closed: LFT, bounds: dict, beta: float | None, *, white_channels: Sequence[int],
                         rate_bounds: bool, basis_length: int, pole: float, nonlinear_error: bool, omega: float,
                         poles: Sequence[float], solver: str, method: str, grid: int, max_rounds: int,
-                        eps: float) -> dict:
+                        eps: float, coupled: bool = False) -> dict:
     """gamma of the closed loop ``closed`` without (``beta`` None) or with the Delta_E block.
 
     Parameters
@@ -49,8 +49,9 @@ def analyze_closed_loop(closed: LFT, bounds: dict, beta: float | None, *, white_
         Rate-bounded SLTV multipliers (False: D-G scalings) and their basis.
     nonlinear_error : bool
         Delta_E nonlinear (static multiplier) or LTI.
-    solver, method, grid, max_rounds, eps
-        As for :func:`pipeline.iqc.analysis.analyze`.
+    solver, method, grid, max_rounds, eps, coupled
+        As for :func:`pipeline.iqc.analysis.analyze` (``coupled``: the full-block multiplier over
+        all SLTV blocks beside the per-block ones).
 
     Returns
     -------
@@ -66,7 +67,8 @@ def analyze_closed_loop(closed: LFT, bounds: dict, beta: float | None, *, white_
         unc["E"] = NormBounded(beta, nonlinear=nonlinear_error, shape=(closed.ny, closed.nu))
     start = time.perf_counter()
     outcome = analyze(lft, unc, L2Gain(), solver=solver, signals=_signals(white_channels, omega, poles),
-                      method=method, grid=grid, max_rounds=max_rounds, eps=eps).summary()
+                      method=method, grid=grid, max_rounds=max_rounds, eps=eps,
+                      coupled=coupled and len(bounds) > 1).summary()
     return {**outcome, "seconds": time.perf_counter() - start, "beta": beta, "delta_size": lft.size,
             "n_states": lft.nx}
 

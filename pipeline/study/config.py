@@ -196,10 +196,11 @@ class IQCConfig:
     """"IPM" (pipeline.iqc.ipm: the frequency route's grid SDP solved with its structure) or any
     installed cvxpy SDP solver ("SCS", "CLARABEL"; these did not finish the m >= 1 analyses of the
     UAS within 150 s)."""
-    timeout_s: float | None = 600.0
+    timeout_s: float | None = 3600.0
     """Wall-clock limit of one analysis (s; it runs in a child process): past it the stage records
-    status "timeout" and no gamma. None: no limit. The longest UAS analysis (m = 6 with Delta_E)
-    took 328 s on the shared 2-core machine."""
+    status "timeout" and no gamma. None: no limit. The m = 6 analysis without Delta_E with the
+    coupled multiplier took 368 s of one core's time, 2238 s of wall time on the shared 2-core
+    machine at a load average of 10-13."""
     retry_timeouts: bool = True
     """Analyse again, on the next run, a stage whose stored outcome is a timeout; False: report the
     stored timeout (unless ``timeout_s`` was raised since). Not part of any stage's key."""
@@ -222,7 +223,17 @@ class IQCConfig:
     rate_bounds: bool = True
     """Rate-bounded SLTV multipliers (increment bounds from the data); False: D-G scalings."""
     basis_length: int = 2
-    pole: float = -0.5
+    pole: float = 0.9
+    """Pole of the rate-bounded multipliers' basis (``pipeline.iqc.SLTV``). 0.9, near the loop's
+    slow modes (its spectral radius is 0.998), where -0.5 was the default before: on the m = 6
+    model (relative heading, without Delta_E, per-block multipliers) the first round's grid gamma is
+    131.1 against 182.7 verified with -0.5; on m = 2 both verify 5.469 / 5.471."""
+    coupled: bool = True
+    """Add the full-block multiplier that couples all SLTV blocks of a model (``pipeline.iqc.coupled``,
+    valid for any rate) to the per-block ones; False: per-block only. It can only lower gamma: on
+    the m = 6 model (relative heading, without Delta_E, L = 2, pole 0.9) it verified 39.27 against
+    182.7 per-block, at about 3.6 s of one core per interior-point iteration (102 iterations)
+    against about 1.2 s per-block; a model with one block is not changed."""
     banded_white: bool = True
     """Banded white noise IQC on the sensor-noise channels (UAS), over ``[-omega, omega]`` with
     basis poles ``poles``: the paper's setting (Section VI-4). On the full default study's models

@@ -355,7 +355,8 @@ class Study:
                                    white_channels=case.white_channels if c.banded_white else (),
                                    rate_bounds=c.rate_bounds, basis_length=c.basis_length, pole=c.pole,
                                    nonlinear_error=c.nonlinear_error, omega=c.omega, poles=c.poles, solver=c.solver,
-                                   method=c.method, grid=c.grid, max_rounds=c.max_rounds, eps=c.eps)
+                                   method=c.method, grid=c.grid, max_rounds=c.max_rounds, eps=c.eps,
+                                   coupled=c.coupled)
 
     def _frozen(self, case: Case, model: dict, bounds: dict) -> dict:
         """The frozen lower bound over the box of ``bounds`` (:func:`pipeline.iqc.closed_loop.frozen_closed_loop`)."""

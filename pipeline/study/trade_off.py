@@ -51,8 +51,21 @@ def table_iii(res: dict) -> list[str]:
             L.append(f"| {m} | {res['models'][m]['delta_size']} | {SETTING_TEXT[label]} | {sig4(e.get('beta'))} "
                      f"| {bound_text(e)} | {sig4(e.get('ratio'))} | {e['status']} | {sig4(e['lmi_dim'])} "
                      f"| {seconds} |")
-    L += [""] + _stage_line(res) + _lower_bound_lines(res) + _notes(res)
+    L += [""] + _multiplier_lines(res, labels) + _stage_line(res) + _lower_bound_lines(res) + _notes(res)
     return L
+
+
+def _multiplier_lines(res: dict, labels: list[str]) -> list[str]:
+    """Which multipliers certified each m's gammas (per-block, or with the coupled full-block one)."""
+    used: dict[str, list[int]] = {}
+    for m in sorted(res["error_gain"]):
+        names = {iqc_entry(res, m, label).get("multiplier") for label in labels} - {None}
+        for name in sorted(names):
+            used.setdefault(name, []).append(m)
+    if not used:
+        return []
+    return ["Multipliers: " + "; ".join(f"{ms_text(ms)}: {name}" for name, ms in used.items())
+            + " (iqc.coupled adds the full-block multiplier over all SLTV blocks of a model with more than one).", ""]
 
 
 def _stage_line(res: dict) -> list[str]:
