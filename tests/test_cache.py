@@ -192,12 +192,20 @@ def stored(tmp_path_factory):
     return config, out, Study(config, out, small=two_masses()).run()
 
 
-def fake_result(gamma: float):
-    """A stand-in for :meth:`Study._iqc` (run in the analysis' child process) giving ``gamma``."""
-    def fake_iqc(self, case, model, bounds, beta):
-        return {"gamma": gamma, "verified": True, "status": "optimal", "message": "", "lmi_dim": 3,
-                "seconds": 0.0, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
-    return fake_iqc
+def fake_study(gamma: float) -> type[Study]:
+    """A Study whose analyses give ``gamma`` (the class goes to the analysis' child process by value)."""
+    class FakeStudy(Study):
+        def _iqc(self, case, model, bounds, beta):
+            return {"gamma": gamma, "verified": True, "status": "optimal", "message": "", "lmi_dim": 3,
+                    "seconds": 0.0, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
+    return FakeStudy
+
+
+class StuckStudy(Study):
+    """A Study whose analyses never return within the limit."""
+
+    def _iqc(self, case, model, bounds, beta):
+        time.sleep(600)
 
 
 def test_retrained_cfnn_invalidates_the_stages_it_feeds(stored, tmp_path, monkeypatch):
@@ -213,8 +221,7 @@ def test_retrained_cfnn_invalidates_the_stages_it_feeds(stored, tmp_path, monkey
         return fit(self, *args, **kwargs)
 
     monkeypatch.setattr(CFNN, "fit", other_fit)
-    monkeypatch.setattr(Study, "_iqc", fake_result(7.0))
-    again = Study(config, copy, small=two_masses()).run()
+    again = fake_study(7.0)(config, copy, small=two_masses()).run()
     st = again["stages"]
     assert st["cfnn-m1"]["key"] == old["key"] and st["cfnn-m1"]["ref"] != old["ref"]
     assert again["cfnn"][0]["train_loss"] != results["cfnn"][0]["train_loss"]     # another model
@@ -232,12 +239,11 @@ def test_training_that_reached_its_time_limit_is_marked(stored, tmp_path, monkey
     _, out, _ = stored
     copy = tmp_path / "cut"
     shutil.copytree(out, copy)
-    monkeypatch.setattr(Study, "_iqc", fake_result(7.0))
     cut = load_config(quick=True, overrides={**TINY, "cfnn": {**TINY["cfnn"], "max_seconds": 1e-3}})
-    st = Study(cut, copy, small=two_masses()).run()["stages"]
+    st = fake_study(7.0)(cut, copy, small=two_masses()).run()["stages"]
     assert st["cfnn-m1"]["time_limited"] and not st["cfnn-m1"]["from_cache"]
     assert not any(s["time_limited"] for name, s in st.items() if name != "cfnn-m1")
-    assert Study(cut, copy, small=two_masses()).run()["stages"]["cfnn-m1"]["time_limited"]   # also when read back
+    assert fake_study(7.0)(cut, copy, small=two_masses()).run()["stages"]["cfnn-m1"]["time_limited"]   # read back
 
 
 def test_copied_artefact_is_rejected_in_the_study(stored, tmp_path, caplog):
@@ -261,24 +267,20 @@ def test_timed_out_analysis_is_retried_on_the_next_run(stored, tmp_path, monkeyp
     _, out, _ = stored
     copy = tmp_path / "timeouts"
     shutil.copytree(out, copy)
-
-    def stuck_iqc(self, case, model, bounds, beta):      # never returns within the limit
-        time.sleep(600)
-
-    monkeypatch.setattr(Study, "_iqc", stuck_iqc)
     iqc = {**TINY["iqc"], "timeout_s": 0.5, "grid": 10}        # grid: keys of their own
     slow = load_config(quick=True, overrides={**TINY, "iqc": iqc})
-    first = Study(slow, copy, small=two_masses()).run()
+    first = StuckStudy(slow, copy, small=two_masses()).run()
     assert all(entry["status"] == "timeout" for entry in first["iqc"].values())
     assert all(first["stages"][f"iqc-m{job}"]["time_limited"] for job in first["iqc"])
 
-    monkeypatch.setattr(Study, "_iqc", fake_result(5.0))
+    five = fake_study(5.0)
     keep = load_config(quick=True, overrides={**TINY, "iqc": {**iqc, "retry_timeouts": False}})
-    kept = Study(keep, copy, small=two_masses()).run()
+    kept = five(keep, copy, small=two_masses()).run()
     assert all(entry["status"] == "timeout" for entry in kept["iqc"].values())
     assert all(kept["stages"][f"iqc-m{job}"]["from_cache"] for job in kept["iqc"])
 
-    retried = Study(slow, copy, small=two_masses()).run()
+    patient = load_config(quick=True, overrides={**TINY, "iqc": {**iqc, "timeout_s": 120.0}})   # a child starts
+    retried = five(patient, copy, small=two_masses()).run()                                    # in about 2 s
     for job, entry in retried["iqc"].items():
         assert (entry["status"], entry["gamma"]) == ("optimal", 5.0)
         assert not retried["stages"][f"iqc-m{job}"]["from_cache"]
@@ -290,9 +292,9 @@ def test_unwritable_cache_mid_run_keeps_the_stages_and_names_the_lost_result(sto
     _, out, _ = stored
     copy = tmp_path / "read-only"
     shutil.copytree(out, copy)
-    monkeypatch.setattr(Study, "_iqc", fake_result(3.0))
+    three = fake_study(3.0)
     changed = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "grid": 11}})
-    study = Study(changed, copy, small=two_masses())
+    study = three(changed, copy, small=two_masses())
     make_read_only(study.cache.root, monkeypatch)
     try:
         with pytest.raises(StageError) as info:
@@ -304,6 +306,6 @@ def test_unwritable_cache_mid_run_keeps_the_stages_and_names_the_lost_result(sto
     assert "PermissionError" in message and "run the same command again" in message
     assert "error-m2" in message.split("kept:")[1]                          # the stages read are kept
     assert "not stored: status optimal, gamma = 3.0" in message
-    resumed = Study(changed, copy, small=two_masses()).run()
+    resumed = three(changed, copy, small=two_masses()).run()
     assert all(s["from_cache"] for name, s in resumed["stages"].items() if not name.startswith("iqc-"))
     assert all(entry["gamma"] == 3.0 for entry in resumed["iqc"].values())

@@ -184,17 +184,34 @@ def test_print_config_is_valid_toml_with_the_quick_preset(capsys):
     assert printed["pnlss"]["samples"] == load_config(quick=True).pnlss.samples != load_config().pnlss.samples
 
 
-def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path, monkeypatch):
+class FailingStudy(Study):
+    """Its analyses fail (a class of this module: the analysis' child process imports it)."""
+
+    def _iqc(self, case, model, bounds, beta):
+        raise SolverError("the solver broke down (injected)")
+
+
+class InfeasibleStudy(Study):
+    """Its analyses report infeasible at once."""
+
+    def _iqc(self, case, model, bounds, beta):
+        return {"gamma": None, "verified": False, "status": "infeasible", "message": "", "lmi_dim": 3,
+                "seconds": 0.1, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
+
+
+class StuckStudy(Study):
+    """Its analyses never return within the limit."""
+
+    def _iqc(self, case, model, bounds, beta):
+        time.sleep(600)
+
+
+def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path):
     config, out, results = quick_run
     copy = tmp_path / "failing"
     shutil.copytree(out, copy)
-
-    def failing_iqc(self, case, model, bounds, beta):      # runs in the analysis' child process
-        raise SolverError("the solver broke down (injected)")
-
-    monkeypatch.setattr(Study, "_iqc", failing_iqc)
     changed = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "grid": 11}})   # new keys
-    again = Study(changed, copy, small=two_masses()).run()
+    again = FailingStudy(changed, copy, small=two_masses()).run()
     entry = again["iqc"]["0-nominal"]
     assert entry["status"] == "failed" and entry["gamma"] is None
     assert "iqc-m0-nominal" in entry["message"] and "injected" in entry["message"]
@@ -205,18 +222,12 @@ def test_failed_analysis_is_reported_not_stored(quick_run, tmp_path, monkeypatch
     assert report["findings"]["iv_gamma_with_error_at_least_without"]["gamma"]["0"]["status_without"] == "failed"
 
 
-def test_infeasible_analysis_without_error_block_implies_infeasible_with_it(quick_run, tmp_path, monkeypatch):
+def test_infeasible_analysis_without_error_block_implies_infeasible_with_it(quick_run, tmp_path):
     config, out, _ = quick_run
     copy = tmp_path / "implied"
     shutil.copytree(out, copy)
-
-    def fake_iqc(self, case, model, bounds, beta):      # runs in the analysis' child process
-        return {"gamma": None, "verified": False, "status": "infeasible", "message": "", "lmi_dim": 3,
-                "seconds": 0.1, "beta": beta, "delta_size": model["lft"].size, "n_states": model["lft"].nx}
-
-    monkeypatch.setattr(Study, "_iqc", fake_iqc)
     changed = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "grid": 7}})   # new keys
-    again = Study(changed, copy, small=two_masses()).run()
+    again = InfeasibleStudy(changed, copy, small=two_masses()).run()
     for key, entry in again["iqc"].items():
         assert entry["status"] == "infeasible" and entry["gamma"] is None
         ran = f"iqc-m{key}" in again["stages"]
@@ -227,18 +238,13 @@ def test_infeasible_analysis_without_error_block_implies_infeasible_with_it(quic
             assert "implied" in entry["message"] and entry["beta"] is not None
 
 
-def test_analysis_past_its_time_limit_is_stopped_and_recorded(quick_run, tmp_path, monkeypatch):
+def test_analysis_past_its_time_limit_is_stopped_and_recorded(quick_run, tmp_path):
     config, out, _ = quick_run
     copy = tmp_path / "slow"
     shutil.copytree(out, copy)
-
-    def stuck_iqc(self, case, model, bounds, beta):      # never returns within the limit
-        time.sleep(600)
-
-    monkeypatch.setattr(Study, "_iqc", stuck_iqc)
     slow = load_config(quick=True, overrides={**TINY, "iqc": {**TINY["iqc"], "timeout_s": 0.5, "grid": 9}})
     start = time.perf_counter()
-    again = Study(slow, copy, small=two_masses()).run()
+    again = StuckStudy(slow, copy, small=two_masses()).run()
     assert time.perf_counter() - start < 120       # the children were stopped, not waited for
     for key, entry in again["iqc"].items():
         assert entry["status"] == "timeout" and entry["gamma"] is None

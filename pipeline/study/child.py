@@ -1,5 +1,12 @@
-"""A function run in a forked child process and polled without blocking (the study's side-by-side
-stages: falsification searches and IQC analyses), and where in the project an exception arose.
+"""A function run in a child process and polled without blocking (the study's side-by-side stages:
+falsification searches and IQC analyses), and where in the project an exception arose.
+
+Children are started fresh ("spawn"), not forked: the parent has run the compiled (JAX) loops,
+whose threads a forked child inherits in whatever state they were, and the study's forked error
+stages deadlocked at their first compiled simulation (all three children asleep on a futex, at 2
+to 4 % of a core, 19:49-19:51 on 2026-12-20). The function goes to the child by value
+(``cloudpickle``: closures over the study's models); the child's log records come back to the
+parent's handlers (the study log and its progress lines) through the result queue.
 
 Children run side by side on the machine's cores, so each uses one BLAS thread unless the user
 chose a number (``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` set). On the project's 2-core
@@ -12,6 +19,8 @@ in its children this way.
 from __future__ import annotations
 
 import contextlib
+import logging
+import logging.handlers
 import os
 import time
 from collections.abc import Callable
@@ -39,8 +48,17 @@ def _blas_threads():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _child(fn, queue, parent: int) -> None:
+class _ToParent(logging.handlers.QueueHandler):
+    """A child's log records, formatted, onto its result queue as ``("log", record)``."""
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        self.queue.put(("log", record))
+
+
+def _child(payload: bytes, queue, parent: int, level: int) -> None:
     import threading
+
+    import cloudpickle
 
     def watchdog() -> None:           # end with the parent, also when it is killed without cleanup
         while os.getppid() == parent:
@@ -48,7 +66,11 @@ def _child(fn, queue, parent: int) -> None:
         os._exit(1)
 
     threading.Thread(target=watchdog, daemon=True).start()
+    logger = logging.getLogger("lftgym")
+    logger.setLevel(level)
+    logger.addHandler(_ToParent(queue))
     try:
+        fn = cloudpickle.loads(payload)
         with _blas_threads():
             queue.put(("ok", fn()))
     except BaseException as exc:  # noqa: BLE001 - handed to the parent, which re-raises
@@ -56,25 +78,34 @@ def _child(fn, queue, parent: int) -> None:
 
 
 class Child:
-    """``fn()`` in a forked child process, polled without blocking."""
+    """``fn()`` in a fresh child process, polled without blocking; its log records are handled
+    by the parent's loggers as they arrive."""
 
-    def __init__(self, fn: Callable[[], dict]) -> None:
+    def __init__(self, fn: Callable[[], Any]) -> None:
         import multiprocessing as mp
-        ctx = mp.get_context("fork")
+
+        import cloudpickle
+        ctx = mp.get_context("spawn")
         self.queue = ctx.Queue()
-        self.proc = ctx.Process(target=_child, args=(fn, self.queue, os.getpid()), daemon=True)
+        level = logging.getLogger("lftgym.pipeline").getEffectiveLevel()
+        self.proc = ctx.Process(target=_child, args=(cloudpickle.dumps(fn), self.queue, os.getpid(), level),
+                                daemon=True)
         self.start = time.perf_counter()
         self.proc.start()
 
     def poll(self) -> tuple[str, Any] | None:
         """``("ok", value)`` or ``("error", message)`` once it has ended, else None."""
         import queue as queues
-        alive = self.proc.is_alive()
-        try:
-            return self.queue.get(timeout=0.0 if alive else 1.0)
-        except queues.Empty:
-            return None if alive else ("error", f"the child process ended without a result "
-                                                f"(exit code {self.proc.exitcode}; out of memory?)")
+        while True:
+            alive = self.proc.is_alive()
+            try:
+                item = self.queue.get(timeout=0.0 if alive else 1.0)
+            except queues.Empty:
+                return None if alive else ("error", f"the child process ended without a result "
+                                                    f"(exit code {self.proc.exitcode}; out of memory?)")
+            if item[0] != "log":
+                return item
+            logging.getLogger(item[1].name).handle(item[1])
 
     def stop(self) -> None:
         if self.proc.is_alive():

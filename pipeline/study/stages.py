@@ -2,7 +2,7 @@
 (:class:`pipeline.study.cache.StageCache`), alone or side by side in child processes.
 
 :meth:`Stages.run` runs a stage in this process; :meth:`Stages.run_side_by_side` runs independent
-stages (the falsification searches) up to a number at once, each in a forked child
+stages (the falsification searches) up to a number at once, each in a spawned child
 (:mod:`pipeline.study.child`); :meth:`Stages.run_analyses` schedules the IQC stage's jobs
 (:class:`Analysis`: the analyses without Delta_E and with each Delta_E bound, and the frozen
 lower bounds beside them) under a time limit. Every stage run is recorded in
@@ -110,7 +110,7 @@ class Stages:
     def run_side_by_side(self, stages: dict[str, tuple], workers: int) -> dict[str, Any]:
         """Independent stages ``name -> (settings, compute, inputs)``, up to ``workers`` at once.
 
-        Cached stages are read; the others run in forked child processes (one BLAS thread each
+        Cached stages are read; the others run in spawned child processes (one BLAS thread each
         unless the user set one, see :mod:`pipeline.study.child`) and are stored as they end. A
         failure stops the others and raises :class:`StageError` (the stages stored so far are kept). Returns
         ``name -> value``.
