@@ -15,6 +15,7 @@ from pipeline.iqc import frequency as fd
 from pipeline.iqc import ipm
 from pipeline.iqc.assembly import assemble
 from pipeline.iqc.examples import random_lft
+from pipeline.iqc.parametrisation import Parametrisation
 
 
 def _problem():
@@ -27,7 +28,7 @@ def _problem():
 def test_affine_maps_reproduce_the_cvxpy_expressions():
     lft, unc, signals = _problem()
     aug, mults, terms, cons = assemble(lft, unc, signals=signals)
-    par = ipm.Parametrisation(ipm._variables(terms, cons))
+    par = Parametrisation(ipm._variables(terms, cons))
     rng = np.random.default_rng(0)
     maps = [(M, par.affine(M, par.size)) for _, M in terms]
     x = rng.standard_normal(par.size)
