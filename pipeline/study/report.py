@@ -108,7 +108,7 @@ def configuration(config: StudyConfig, quick: bool | None = None,
 def _header(res: dict, run: dict) -> list[str]:
     if run["name"] == "quick":
         what = ("**Quick configuration** (`python -m pipeline --quick`): every stage at small budgets, to try the "
-                "chain end to end in about a minute. Its numbers are too coarse to judge the paper's findings "
+                "chain end to end in a few minutes. Its numbers are too coarse to judge the paper's findings "
                 "by; the full study (`python -m pipeline`) is the one to read them from.")
     else:
         what = "**Full configuration** (`python -m pipeline`): the study's default settings."
