@@ -225,15 +225,18 @@ class IQCConfig:
     basis_length: int = 2
     pole: float = 0.9
     """Pole of the rate-bounded multipliers' basis (``pipeline.iqc.SLTV``). 0.9, near the loop's
-    slow modes (its spectral radius is 0.998), where -0.5 was the default before: on the m = 6
-    model (relative heading, without Delta_E, per-block multipliers) the first round's grid gamma is
-    131.1 against 182.7 verified with -0.5; on m = 2 both verify 5.469 / 5.471."""
+    slow modes (its spectral radius is 0.998), where -0.5 was the default before: on the previous
+    study's m = 6 model with the relative heading's bounds (without Delta_E, per-block multipliers)
+    the first round's grid gamma is 131.1 against 182.7 verified with -0.5; on its m = 2 model both
+    verify 5.469 / 5.471."""
     coupled: bool = True
     """Add the full-block multiplier that couples all SLTV blocks of a model (``pipeline.iqc.coupled``,
     valid for any rate) to the per-block ones; False: per-block only. It can only lower gamma: on
-    the m = 6 model (relative heading, without Delta_E, L = 2, pole 0.9) it verified 39.27 against
-    182.7 per-block, at about 3.6 s of one core per interior-point iteration (102 iterations)
-    against about 1.2 s per-block; a model with one block is not changed."""
+    the previous study's m = 6 model with the relative heading's bounds (without Delta_E, L = 2, pole
+    0.9) it verified 39.27 against 182.7 per-block, in 102 interior-point iterations of about 3.6 s
+    of one core (3.2 times a per-block iteration's arithmetic, 56.2 against 17.7 GFLOP); a model
+    with one block is not changed. In the full default study it certified m = 6 at 26.74 without
+    Delta_E (frozen lower bound 7.204) in 760 s of wall time."""
     banded_white: bool = True
     """Banded white noise IQC on the sensor-noise channels (UAS), over ``[-omega, omega]`` with
     basis poles ``poles``: the paper's setting (Section VI-4). On the full default study's models
