@@ -10,10 +10,10 @@ of swapping or running for hours.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
+from lftgym._checks import available_memory
 from lftgym.errors import ConfigError
 
 #: bytes one stored simulation (an :class:`~agents.base.Evaluation`) takes besides its parameters:
@@ -84,21 +84,6 @@ def check_bool(value, name: str) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise ConfigError(f"{name} must be True or False, got {value!r}")
     return bool(value)
-
-
-def available_memory() -> int | None:
-    """Bytes of memory free for new processes (``MemAvailable`` on Linux), None where unknown."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def evaluations_bytes(budget: int, param_dim: int) -> int:

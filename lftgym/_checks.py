@@ -12,6 +12,7 @@ from __future__ import annotations
 import inspect
 import math
 import numbers
+import os
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -178,3 +179,18 @@ def check_keywords(target: Callable, kwargs: Mapping[str, Any], what: str) -> No
     if unknown:
         raise ConfigError(f"unknown keyword argument(s) {', '.join(map(repr, unknown))} for {what}; "
                           f"it takes {', '.join(accepted)}")
+
+
+def available_memory() -> int | None:
+    """Bytes of memory free for new processes (``MemAvailable`` on Linux), None where unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None

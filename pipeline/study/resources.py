@@ -22,9 +22,9 @@ pipeline.study.resources`` prints them beside the measured peak memory of the st
 
 from __future__ import annotations
 
-import os
 from math import comb
 
+from lftgym._checks import available_memory
 from lftgym.errors import ConfigError
 
 #: copies of the PNLSS regression matrix held at once (scaled copy, cvxpy's and the solver's data)
@@ -40,21 +40,6 @@ SEARCH_BYTES_PER_STEP = 40_000
 IQC_LMI_DIM = 128
 #: share of the available memory a study may plan to use
 USABLE_SHARE = 0.8
-
-
-def available_memory() -> int:
-    """Bytes of memory available now (``MemAvailable`` of /proc/meminfo, else the physical memory)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return 1 << 62          # unknown: no limit
 
 
 def _uas(config) -> bool:
@@ -109,7 +94,10 @@ def check_memory(config, *, n_nonlinear: int | None = None, n_variables: int | N
         Naming the settings of the first stage over :data:`USABLE_SHARE` of the available memory,
         with the estimate.
     """
-    limit = USABLE_SHARE * (available_memory() if available is None else available)
+    free = available_memory() if available is None else available
+    if free is None:                # unknown: no limit
+        return
+    limit = USABLE_SHARE * free
     for stage, (keys, need) in estimates(config, n_nonlinear=n_nonlinear, n_variables=n_variables).items():
         if need > limit:
             for key, label in (labels or {}).items():
