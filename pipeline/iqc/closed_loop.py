@@ -67,8 +67,7 @@ def analyze_closed_loop(closed: LFT, bounds: dict, beta: float | None, *, white_
         unc["E"] = NormBounded(beta, nonlinear=nonlinear_error, shape=(closed.ny, closed.nu))
     start = time.perf_counter()
     outcome = analyze(lft, unc, L2Gain(), solver=solver, signals=_signals(white_channels, omega, poles),
-                      method=method, grid=grid, max_rounds=max_rounds, eps=eps,
-                      coupled=coupled and len(bounds) > 1).summary()
+                      method=method, grid=grid, max_rounds=max_rounds, eps=eps, coupled=coupled).summary()
     return {**outcome, "seconds": time.perf_counter() - start, "beta": beta, "delta_size": lft.size,
             "n_states": lft.nx}
 
